@@ -1,0 +1,31 @@
+# prefmmt_jax: the commands a user runs. Everything goes through the package's own CLIs.
+PYTHON ?= python3
+QUICK ?= 0
+SEEDS ?=
+TASKS ?=
+METHODS ?=
+PRESET ?= tiny
+PT_LABELS_URL ?= https://github.com/csmile-1006/PreferenceTransformer/archive/f71647bb075c8287e2f26aded78aa8f1ac176eb5.tar.gz
+
+.PHONY: install test reproduce-table1 datasets datasets-tiny fetch-labels bench
+
+install:
+	$(PYTHON) -m pip install -c constraints/cpu.txt -e ".[test,envs]"
+
+test:
+	$(PYTHON) -m pytest -q tests
+
+# Table 1 of the paper. QUICK=1: the small CPU preset on the embedded default data.
+reproduce-table1:
+	$(PYTHON) -m prefmmt_jax.experiments.cli $(if $(filter 1,$(QUICK)),--quick) \
+	  $(if $(SEEDS),--seeds $(SEEDS)) $(if $(TASKS),--tasks $(TASKS)) $(if $(METHODS),--methods $(METHODS))
+
+datasets:
+	$(PYTHON) -m prefmmt_jax.generate.cli --preset $(PRESET)
+
+datasets-tiny:
+	$(PYTHON) -m prefmmt_jax.generate.cli --preset tiny
+
+# PT's human labels (MIT) on a machine with internet, into human_labels/pt/.
+fetch-labels:
+	$(PYTHON) -m human_labels.fetch --url $(PT_LABELS_URL) --out human_labels/pt

@@ -1,0 +1,13 @@
+"""prefmmt_jax: preference-based reward models and offline RL in pure-functional JAX/Flax.
+
+Sub-packages, one job each:
+  models/       reward models (PrefMMT, PrefIntra, PrefInter, PT, MR, PrefLSTM) and their registry
+  data/         D4RL HDF5 files, PT label files, our label format, query batches, scripted teacher
+  training/     Bradley-Terry loss, the jitted reward-training loop, checkpoints
+  compat/       drop-in wrapper and checkpoint export for Preference Transformer pipelines
+  envs/         MJX hopper / walker2d / antmaze, batched MetaWorld, evaluation
+  rl/           IQL, CPL, SAC and PT-style reward relabelling
+  generate/     behaviour policies, D4RL-format dataset recipes and preference labels made here
+  experiments/  Table 1: declarative sweep config, resumable runner, tables and plots
+"""
+__version__ = "0.1.0"
