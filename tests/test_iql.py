@@ -1,0 +1,155 @@
+"""IQL: losses against hand-computed values, learning a known optimal action, vmap == single runs,
+and one compilation per chunk shape."""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.rl import iql
+from prefmmt_jax.rl.replay import iql_dataset
+
+TINY = iql.IQLConfig(hidden_dims=(32, 32), batch_size=64, max_steps=2000)
+
+
+def bandit_qdata(n=2048, seed=0):
+    """1-D contextual bandit: s ~ U(-1, 1), best action f(s) = 0.6 s, reward -(a - f(s))^2.
+    Half the data acts near f(s) (std 0.05), half uniformly at random; every step is terminal."""
+    rng = np.random.default_rng(seed)
+    s = rng.uniform(-1, 1, size=(n, 1)).astype(np.float32)
+    good = 0.6 * s + 0.05 * rng.standard_normal((n, 1))
+    bad = rng.uniform(-1, 1, size=(n, 1))
+    a = np.where(rng.uniform(size=(n, 1)) < 0.5, good, bad).astype(np.float32)
+    r = -((a - 0.6 * s) ** 2)[:, 0]
+    return {"observations": s, "actions": np.clip(a, -1, 1), "rewards": r.astype(np.float32),
+            "terminals": np.ones(n, np.float32), "next_observations": s.copy()}
+
+
+def small_dataset(n=300, obs_dim=3, act_dim=2, seed=1):
+    rng = np.random.default_rng(seed)
+    q = {"observations": rng.standard_normal((n, obs_dim)).astype(np.float32),
+         "actions": rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
+         "rewards": rng.standard_normal(n).astype(np.float32),
+         "terminals": (rng.uniform(size=n) < 0.05).astype(np.float32),
+         "next_observations": rng.standard_normal((n, obs_dim)).astype(np.float32)}
+    return q
+
+
+def test_expectile_loss_hand_values():
+    diff = jnp.array([1.0, -2.0, 0.0])
+    np.testing.assert_allclose(iql.expectile_loss(diff, 0.7), [0.7, 0.3 * 4.0, 0.0], rtol=1e-6)
+    np.testing.assert_allclose(iql.expectile_loss(diff, 0.9), [0.9, 0.1 * 4.0, 0.0], rtol=1e-6)
+
+
+def test_awr_weights_and_loss_hand_values():
+    q, v = jnp.array([1.0, 0.0, 2.0]), jnp.array([0.5, 0.0, 0.0])
+    w = iql.awr_weights(q, v, 3.0)
+    np.testing.assert_allclose(w, [math.exp(1.5), 1.0, 100.0], rtol=1e-6)  # exp(6) = 403 -> 100
+    loss = iql.awr_actor_loss(jnp.array([-1.0, -2.0, -0.5]), w)
+    np.testing.assert_allclose(loss, (math.exp(1.5) * 1.0 + 2.0 + 50.0) / 3.0, rtol=1e-6)
+
+
+def test_actor_cosine_schedule():
+    hp = iql.IQLHparams.locomotion()
+    cfg = iql.IQLConfig(max_steps=100)
+    np.testing.assert_allclose(iql.actor_lr_at(cfg, hp, 0), 3e-4, rtol=1e-6)
+    np.testing.assert_allclose(iql.actor_lr_at(cfg, hp, 50), 1.5e-4, rtol=1e-5)
+    np.testing.assert_allclose(iql.actor_lr_at(cfg, hp, 100), 0.0, atol=1e-12)
+
+
+def test_presets_and_dataset_prep():
+    assert float(iql.IQLHparams.antmaze().expectile) == 0.9
+    assert float(iql.IQLHparams.antmaze().temperature) == 10.0
+    assert iql.IQLHparams.metaworld() == iql.IQLHparams.locomotion()
+    with pytest.raises(PrefMMTInputError, match="preset"):
+        iql.IQLHparams.preset("kitchen")
+    q = small_dataset()
+    q["actions"][0] = 1.0
+    d = iql_dataset(q)
+    assert float(d["actions"][0, 0]) == pytest.approx(1 - 1e-5)
+    np.testing.assert_array_equal(np.asarray(d["masks"]), 1.0 - q["terminals"])
+
+
+def test_iql_learns_bandit_optimal_action():
+    """Tolerance: mean |pi(s) - f(s)| over s in [-0.9, 0.9] below 0.06 (data noise std is 0.05;
+    plain BC on the same data regresses towards 0.3 s, error ~0.15).
+
+    Two runs in one vmap: run 0 is IQL (antmaze preset, temperature 10), run 1 the same with
+    temperature 0 (AWR weights all 1 = behaviour cloning), which must be clearly worse."""
+    data = iql_dataset(bandit_qdata())
+    cfg = iql.IQLConfig(hidden_dims=(32, 32), batch_size=128, max_steps=3000)
+    hp = iql.IQLHparams.antmaze(actor_lr=1e-3, critic_lr=1e-3, value_lr=1e-3)
+    hps = iql.stack_hparams([hp, hp.replace(temperature=0.0)])
+    eval_s = jnp.linspace(-0.9, 0.9, 19)[:, None]
+    actor = iql.actor_def(cfg, 1)
+    errors = []
+
+    def eval_fn(actor_params):  # batched over the 2 runs
+        act = jax.vmap(actor.deterministic, in_axes=(0, None))(actor_params, eval_s)
+        err = np.asarray(jnp.mean(jnp.abs(act - 0.6 * eval_s), axis=(1, 2)))
+        errors.append(err)
+        return -err
+
+    keys = jnp.stack([jax.random.PRNGKey(0)] * 2)
+    states, history = iql.train_iql_runs(cfg, hps, data, keys, eval_fn=eval_fn, eval_every=1500,
+                                         progress=False)
+    assert [s for s, _ in history] == [1500, 3000]
+    assert np.asarray(states.step).tolist() == [3000, 3000]
+    iql_err, bc_err = errors[-1]
+    print("bandit |pi(s) - f(s)|: IQL", iql_err, "BC", bc_err)
+    assert iql_err < 0.06, errors
+    assert bc_err > iql_err + 0.03, errors
+
+
+def _leaves_close(a, b, atol=1e-5):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=atol, rtol=1e-4)
+
+
+def test_vmapped_runs_equal_single_runs():
+    q = small_dataset()
+    data = iql_dataset(q)
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    hps = [iql.IQLHparams.locomotion(), iql.IQLHparams.antmaze(), iql.IQLHparams.locomotion(tau=0.01)]
+    rewards = np.stack([q["rewards"], 2 * q["rewards"], -q["rewards"]]).astype(np.float32)
+    runs = iql.init_runs(keys, iql.stack_hparams(hps), TINY, 3, 2)
+    runs_data = dict(data, rewards=jnp.asarray(rewards))
+    runs, metrics = iql.update_runs(runs, runs_data, 7, per_run_keys=("rewards",))
+    assert metrics["critic_loss"].shape == (3,)
+    for i in range(3):
+        single = iql.init_state(TINY, hps[i], keys[i], 3, 2)
+        single, m = iql.update_chunk(single, dict(data, rewards=jnp.asarray(rewards[i])), 7)
+        _leaves_close(iql.run_slice(runs, i), single)
+        np.testing.assert_allclose(metrics["critic_loss"][i], m["critic_loss"], rtol=1e-4)
+
+
+def test_update_chunk_compiles_once_and_is_deterministic():
+    data = iql_dataset(small_dataset())
+    s0 = iql.init_state(TINY, iql.IQLHparams.locomotion(), jax.random.PRNGKey(5), 3, 2)
+    before = iql.TRACE_COUNTS["update_chunk"]
+    s1, _ = iql.update_chunk(s0, data, 7)  # (shapes shared with the vmap test: may be cached already)
+    first = iql.TRACE_COUNTS["update_chunk"] - before
+    assert first in (0, 1)
+    s2, _ = iql.update_chunk(s1, data, 7)  # new values, new hparams, new rewards: no retrace
+    s3, _ = iql.update_chunk(s2.replace(hparams=iql._as_float32(iql.IQLHparams.antmaze())),
+                             dict(data, rewards=2 * data["rewards"]), 7)
+    assert iql.TRACE_COUNTS["update_chunk"] - before == first
+    assert int(s3.step) == 21
+    # same seed, same numbers; the per-step jit gives the same result as the fused chunk
+    again, _ = iql.update_chunk(s0, data, 7)
+    _leaves_close(again, s1, atol=0)
+    stepped = s0
+    for _ in range(7):
+        stepped, _ = iql.update_step(stepped, data)
+    _leaves_close(stepped, s1, atol=1e-6)
+
+
+def test_update_runs_rejects_unknown_per_run_key():
+    data = iql_dataset(small_dataset())
+    with pytest.raises(PrefMMTInputError, match="per_run_keys"):
+        iql.update_runs(None, data, 2, per_run_keys=("reward",))
+    with pytest.raises(PrefMMTInputError, match="hparams"):
+        iql.init_runs(jax.random.split(jax.random.PRNGKey(0), 2), iql.stack_hparams([iql.IQLHparams()] * 3),
+                      TINY, 3, 2)
