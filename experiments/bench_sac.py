@@ -1,0 +1,120 @@
+"""SAC on MJX: env-steps/s and updates/s of the fused chunk vs a per-step jitted baseline, and the
+wall-clock to an "expert-ish" eval return per task.
+
+    python experiments/bench_sac.py            # GPU: hopper + walker2d, full-preset SAC config
+    python experiments/bench_sac.py --quick    # CPU smoke run (tiny nets, few steps)
+
+Prints one JSON line at the end: per task {fused_env_steps_per_s, baseline_env_steps_per_s,
+speedup, updates_per_s, seconds_to_target, best_eval_return, ...}.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run from a checkout
+
+import jax
+import numpy as np
+
+from prefmmt_jax.generate.locomotion import make_task_env
+from prefmmt_jax.generate.presets import get_preset
+from prefmmt_jax.rl import sac
+
+# "expert-ish" in OUR MJX envs (undiscounted 1000-step returns); D4RL's experts score ~3200 / ~4600.
+TARGETS = {"hopper": 2500.0, "walker2d": 3000.0}
+
+
+def _block(state):
+    jax.block_until_ready(state.env_steps)
+
+
+def throughput(env, config, hparams, n_steps_measure: int, key):
+    """(fused env-steps/s, per-step env-steps/s, fused updates/s, compile seconds)."""
+    chunk = sac.make_chunk_fn(env, config)
+    step = sac.make_step_fn(env, config)
+    # warm the buffer past learning_starts so both paths time real updates
+    state = sac.init_sac(env, config, hparams, key)
+    t0 = time.perf_counter()
+    state, _ = chunk(state, hparams)
+    _block(state)
+    compile_s = time.perf_counter() - t0
+    while int(state.buffer.rows_written) * config.n_envs < config.learning_starts:
+        state, _ = chunk(state, hparams)
+    n_chunks = max(1, n_steps_measure // config.steps_per_chunk)
+    t0 = time.perf_counter()
+    for _ in range(n_chunks):
+        state, _ = chunk(state, hparams)
+    _block(state)
+    fused_s = time.perf_counter() - t0
+    fused_steps = n_chunks * config.steps_per_chunk
+    state, _ = step(state, hparams)   # compile the baseline
+    _block(state)
+    t0 = time.perf_counter()
+    for _ in range(fused_steps):
+        state, _ = step(state, hparams)
+    _block(state)
+    base_s = time.perf_counter() - t0
+    fused = fused_steps * config.n_envs / fused_s
+    base = fused_steps * config.n_envs / base_s
+    return fused, base, fused_steps * config.updates_per_step / fused_s, compile_s
+
+
+def time_to_target(env, task, preset, key, max_chunks, target):
+    cfg = dataclasses.replace(preset.sac, episode_length=preset.episode_length)
+    evaluate = sac.make_evaluator(env, cfg, preset.eval_episodes, jax.random.fold_in(key, 1))
+    chunk = sac.make_chunk_fn(env, cfg)
+    state = sac.init_sac(env, cfg, preset.sac_hparams, key)
+    start = time.perf_counter()
+    best, reached, curve = -np.inf, None, []
+    for i in range(max_chunks):
+        state, _ = chunk(state, preset.sac_hparams)
+        if (i + 1) % preset.checkpoint_every == 0 or i + 1 == max_chunks:
+            ret = float(np.mean(evaluate(state.actor_params)))
+            elapsed = time.perf_counter() - start
+            curve.append((int(state.env_steps) * cfg.n_envs, round(ret, 1), round(elapsed, 1)))
+            best = max(best, ret)
+            print(f"  {task}: {curve[-1][0]} transitions, eval {ret:.1f}, {elapsed:.0f}s", flush=True)
+            if reached is None and ret >= target:
+                reached = elapsed
+                break
+    return {"seconds_to_target": reached, "target_return": target, "best_eval_return": best,
+            "curve": curve, "total_seconds": round(time.perf_counter() - start, 1)}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--quick", action="store_true", help="tiny CPU smoke run")
+    p.add_argument("--tasks", nargs="+", default=["hopper", "walker2d"])
+    p.add_argument("--measure-steps", type=int, default=None, help="env steps timed for the throughput ratio")
+    p.add_argument("--max-chunks", type=int, default=None, help="chunks for the time-to-target run")
+    args = p.parse_args(argv)
+    preset = get_preset("test" if args.quick else "full").locomotion
+    tasks = args.tasks[:1] if args.quick else args.tasks
+    measure = args.measure_steps or (100 if args.quick else 2000)
+    max_chunks = args.max_chunks or (2 if args.quick else preset.n_chunks)
+    results = {"backend": jax.default_backend(), "device": str(jax.devices()[0]), "quick": args.quick,
+               "sac_config": preset.sac.to_dict(), "tasks": {}}
+    for task in tasks:
+        env = make_task_env(task, preset.episode_length)
+        cfg = dataclasses.replace(preset.sac, episode_length=preset.episode_length)
+        key = jax.random.PRNGKey(0)
+        fused, base, ups, compile_s = throughput(env, cfg, preset.sac_hparams, measure, key)
+        print(f"{task}: fused {fused:.0f} env-steps/s ({ups:.0f} updates/s) vs per-step {base:.0f} "
+              f"env-steps/s -> x{fused / base:.2f}; first chunk (compile) {compile_s:.1f}s", flush=True)
+        entry = {"fused_env_steps_per_s": round(fused, 1), "baseline_env_steps_per_s": round(base, 1),
+                 "speedup": round(fused / base, 3), "updates_per_s": round(ups, 1),
+                 "compile_seconds": round(compile_s, 1)}
+        entry.update(time_to_target(env, task, preset, jax.random.PRNGKey(1), max_chunks,
+                                    TARGETS.get(task, np.inf)))
+        results["tasks"][task] = entry
+    print(json.dumps(results))
+
+
+if __name__ == "__main__":
+    main()

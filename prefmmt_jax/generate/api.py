@@ -1,0 +1,188 @@
+"""Build the data made here into the cache, resumably; ``ensure_task_data`` for the Table 1 runner.
+
+Cache layout (``cache_dir`` = ``$PREFMMT_DATA`` or ``~/.cache/prefmmt_jax``; one root per preset)::
+
+    <cache>/<preset>/manifest.json                       finished pieces + recipe hashes
+    <cache>/<preset>/d4rl/<task>-<dataset>-v2.hdf5         hopper/walker2d: medium-replay, medium, expert, medium-expert
+    <cache>/<preset>/metaworld/<task>.hdf5                 sweep-into, drawer-open, button-press, window-close
+    <cache>/<preset>/sac/<task>/ckpt_XXXX.msgpack(.json)   SAC checkpoints (+ checkpoints.json)
+    <cache>/<preset>/labels/<teacher>/<env id>/            PT's trio (indices_num<N>, indices_2_num<N>, label_human)
+    <cache>/<preset>/labels/<teacher>/<env id>.npz         the same labels in our safe format
+    <cache>/<preset>/references/<task>.json                random / expert returns measured in our envs
+    <cache>/<preset>/reference_scores.json                 what ``envs.reference_scores`` reads (``path=``)
+
+``<teacher>`` is ``synthetic`` (the non-Markovian "human" stand-in) or ``scripted`` (PT's rule).
+For PT: ``--data_dir <cache>/<preset>/labels/synthetic``. The ``full`` preset also merges its
+locomotion references into ``<cache>/reference_scores.json`` (``reference_scores``' default path).
+"""
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import os
+import pathlib
+from typing import Callable, Dict, Iterable, Optional, Tuple
+
+from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.generate import locomotion, metaworld
+from prefmmt_jax.generate.manifest import Manifest
+from prefmmt_jax.generate.preferences import build_labels, label_outputs, label_paths
+from prefmmt_jax.generate.presets import (LOCOMOTION_QUERY_LEN, METAWORLD_QUERY_LEN, get_preset,
+                                          recipe_hash)
+
+TABLE1_TASKS = ("hopper-medium-replay", "hopper-medium-expert", "walker2d-medium-replay",
+                "walker2d-medium-expert", "sweep-into", "drawer-open", "button-press", "window-close")
+LABELLED_LOCOMOTION = ("medium-replay", "medium-expert")
+
+
+def default_cache_dir() -> pathlib.Path:
+    env = os.environ.get("PREFMMT_DATA")
+    return pathlib.Path(env) if env else pathlib.Path.home() / ".cache" / "prefmmt_jax"
+
+
+def preset_root(cache_dir, preset: str) -> str:
+    return os.path.join(os.fspath(cache_dir if cache_dir is not None else default_cache_dir()), preset)
+
+
+def parse_task(task: str) -> Tuple[str, str, Optional[str]]:
+    """-> (domain, base task, dataset kind or None). ``hopper-medium-replay(-v2)``, ``hopper``,
+    ``sweep-into``, ``metaworld_sweep-into-v2``, ``antmaze-...``."""
+    name = task.strip().lower()
+    if name.startswith("antmaze"):
+        return "antmaze", name, None
+    if name.startswith("metaworld_"):
+        name = name[len("metaworld_"):]
+    for suffix in ("-v2", "-v3"):
+        if name.endswith(suffix):
+            name = name[: -len(suffix)]
+    if name in metaworld.TASKS:
+        return "metaworld", name, None
+    for base in locomotion.TASKS:
+        if name == base:
+            return "locomotion", base, None
+        if name.startswith(base + "-") and name[len(base) + 1:] in locomotion.DATASETS:
+            return "locomotion", base, name[len(base) + 1:]
+    raise PrefMMTInputError(f"unknown task {task!r}", field="task",
+                            expected=f"one of {list(TABLE1_TASKS)}, hopper, walker2d or antmaze-*")
+
+
+def _labels_info(root: str, env_id: str, query_len: int, n_pairs: int) -> Dict:
+    paths = label_paths(os.path.join(root, "labels"), env_id)
+    return {t: {**p, "pt_data_dir": os.path.dirname(p["pt_dir"]), "n_pairs": n_pairs}
+            for t, p in paths.items()} | {"query_len": query_len}
+
+
+def _write_references(root: str, cache_dir, preset_name: str, task: str, entry: Dict) -> Optional[str]:
+    from prefmmt_jax.envs.reference_scores import write_our_references
+
+    if not (isinstance(entry.get("random"), (int, float)) and isinstance(entry.get("expert"), (int, float))
+            and entry["expert"] > entry["random"]):
+        return None   # recorded in references/<task>.json; reference_scores needs expert > random
+    path = os.path.join(root, "reference_scores.json")
+    write_our_references({task: entry}, path)
+    if preset_name == "full":
+        write_our_references({task: entry}, os.path.join(os.fspath(cache_dir), "reference_scores.json"))
+    return path
+
+
+def build(preset: str, tasks: Iterable[str], cache_dir=None, progress: bool = True,
+          after_piece: Optional[Callable[[str], None]] = None, env_factory: Optional[Callable] = None,
+          metaworld_preset=None) -> Dict[str, Dict]:
+    """Build everything ``tasks`` need under ``<cache_dir>/<preset>``; skip finished pieces.
+
+    ``after_piece(name)`` is called after every piece (done or skipped): the tests use it to
+    simulate a kill. Returns ``{task: ensure_task_data-style paths}``."""
+    from tqdm.auto import tqdm
+
+    cache_dir = os.fspath(cache_dir if cache_dir is not None else default_cache_dir())
+    spec = get_preset(preset)
+    mw_preset = metaworld_preset or spec.metaworld
+    root = preset_root(cache_dir, preset)
+    os.makedirs(root, exist_ok=True)
+    manifest = Manifest(root)
+    parsed = [parse_task(t) for t in tasks]
+    results: Dict[str, Dict] = {}
+    bases = []
+    for domain, base, _ in parsed:
+        if (domain, base) not in bases:
+            bases.append((domain, base))
+    n_pairs = spec.labels.n_pairs
+    loco_ql = spec.labels.locomotion_query_len or LOCOMOTION_QUERY_LEN
+    bar = tqdm(bases, desc=f"datasets ({preset})", disable=not progress)
+    for domain, base in bar:
+        bar.set_postfix(task=base)
+        if domain == "antmaze":
+            results[base] = _antmaze(base, preset, cache_dir)
+            continue
+        if domain == "locomotion":
+            paths = locomotion.build_task(base, spec.locomotion, preset, root, manifest, spec.seed,
+                                          env_factory=env_factory, progress=progress, after_piece=after_piece)
+            import json
+            with open(paths["references"], "r", encoding="utf-8") as handle:
+                ref_file = _write_references(root, cache_dir, preset, base, json.load(handle))
+            for kind in locomotion.DATASETS:
+                env_id = locomotion.dataset_id(base, kind)
+                entry = {"hdf5": paths[kind], "env_id": env_id, "task": f"{base}-{kind}", "domain": domain,
+                         "root": root, "references": ref_file, "reference_record": paths["references"]}
+                if kind in LABELLED_LOCOMOTION:
+                    name = f"labels/{env_id}"
+                    manifest.run(name, recipe_hash("labels", manifest.pieces[f"{base}/{'sac+medium-replay' if kind == 'medium-replay' else 'medium-expert'}"]["hash"],
+                                                   spec.labels, loco_ql),
+                                 label_outputs(os.path.join(root, "labels"), env_id, n_pairs),
+                                 lambda p=paths[kind], e=env_id: build_labels(
+                                     p, e, "locomotion", os.path.join(root, "labels"), n_pairs,
+                                     loco_ql, spec.labels.seed, {"preset": preset}))
+                    if after_piece:
+                        after_piece(name)
+                    entry["labels"] = _labels_info(root, env_id, loco_ql, n_pairs)
+                results[f"{base}-{kind}"] = entry
+        else:
+            path = metaworld.dataset_path(root, base)
+            ref_path = os.path.join(root, "references", f"{base}.json")
+            h = recipe_hash("metaworld", base, preset, mw_preset, spec.seed)
+
+            def build_mw(b=base):
+                stats = metaworld.build_task(b, mw_preset, preset, root, spec.seed, progress)
+                metaworld.reference_returns(b, stats, root)
+                return {"level_stats": stats}
+
+            manifest.run(f"{base}/dataset", h, [path, ref_path], build_mw)
+            if after_piece:
+                after_piece(f"{base}/dataset")
+            name = f"labels/{base}"
+            manifest.run(name, recipe_hash("labels", h, spec.labels, METAWORLD_QUERY_LEN),
+                         label_outputs(os.path.join(root, "labels"), base, n_pairs),
+                         lambda b=base, p=path: build_labels(p, b, "metaworld", os.path.join(root, "labels"),
+                                                             n_pairs, METAWORLD_QUERY_LEN, spec.labels.seed,
+                                                             {"preset": preset}))
+            if after_piece:
+                after_piece(name)
+            results[base] = {"hdf5": path, "env_id": base, "task": base, "domain": domain, "root": root,
+                             "references": None, "reference_record": ref_path,
+                             "labels": _labels_info(root, base, METAWORLD_QUERY_LEN, n_pairs)}
+    return results
+
+
+def _antmaze(task: str, preset: str, cache_dir) -> Dict:
+    if importlib.util.find_spec("prefmmt_jax.generate.antmaze") is None:
+        raise PrefMMTInputError(f"AntMaze data ({task!r}) need prefmmt_jax.generate.antmaze, which is not "
+                                "available", field="task")
+    module = importlib.import_module("prefmmt_jax.generate.antmaze")
+    return module.ensure_antmaze_data(task, preset, cache_dir)
+
+
+def ensure_task_data(task: str, preset: str = "tiny", cache_dir=None, progress: bool = True) -> Dict:
+    """Make sure the data of one Table 1 task exist (building what is missing); return their paths.
+
+    Keys: ``hdf5`` (D4RL-format file), ``env_id``, ``labels`` ({``synthetic``|``scripted``:
+    {``pt_dir``, ``pt_data_dir``, ``npz``, ``n_pairs``}, ``query_len``}), ``references`` (the
+    ``reference_scores.json`` to pass as ``path=``; None for MetaWorld), ``root``.
+    AntMaze tasks are delegated to ``prefmmt_jax.generate.antmaze.ensure_antmaze_data``."""
+    domain, base, kind = parse_task(task)
+    if domain == "antmaze":
+        return _antmaze(task, preset, cache_dir)
+    if domain == "locomotion" and kind is None:
+        raise PrefMMTInputError(f"task {task!r} names no dataset", field="task",
+                                expected=f"{base}-<{'|'.join(locomotion.DATASETS)}>")
+    results = build(preset, [task], cache_dir, progress=progress)
+    return results[f"{base}-{kind}" if domain == "locomotion" else base]

@@ -1,0 +1,267 @@
+"""D4RL-style locomotion datasets (hopper, walker2d) made with our SAC in our MJX envs.
+
+Recipe (D4RL ``scripts/generation/mujoco``, see d4rl_facts §4):
+  * train SAC, checkpointing and evaluating (deterministic, ``eval_episodes``) along the way;
+  * ``expert``        = the final SAC policy, ``expert_transitions`` steps of SAMPLED actions;
+  * ``medium``        = the checkpoint whose eval return is closest to 1/3 of the final one,
+                        ``medium_transitions`` sampled steps;
+  * ``medium-replay`` = SAC's replay buffer up to the medium checkpoint;
+  * ``medium-expert`` = medium (cut at its last terminal/timeout) + expert, capped at
+                        ``medium_expert_max`` rows (D4RL's ``stitch_dataset.py``).
+Rollouts run ``rollout_envs`` auto-reset lanes; rows are stored lane after lane, ``timeouts`` at
+the time limit (1000) and ``terminals`` on falls, plus ``next_observations``, ``infos/qpos``,
+``infos/qvel`` and ``infos/action_log_probs``. A lane's last row is marked as a timeout (the
+collection budget truncates that episode), so episodes never run into each other.
+Files are named like D4RL's (``hopper-medium-replay-v2.hdf5``) so PT's ``--env`` ids map onto
+them, but they are OUR data (attrs ``synthetic = True``, ``source = prefmmt_jax``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from typing import Callable, Dict, List, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from prefmmt_jax import __version__
+from prefmmt_jax.data.atomic import atomic_write_bytes
+from prefmmt_jax.data.d4rl import load_d4rl_hdf5, write_d4rl_hdf5
+from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.generate.presets import LocomotionPreset, recipe_hash
+from prefmmt_jax.rl import sac
+
+TASKS = ("hopper", "walker2d")
+DATASETS = ("medium-replay", "medium", "expert", "medium-expert")
+
+_COMPILED: Dict = {}   # (task, static settings) -> compiled functions, so reruns in one process reuse them
+
+
+def dataset_id(task: str, kind: str) -> str:
+    return f"{task}-{kind}-v2"
+
+
+def dataset_path(root: str, task: str, kind: str) -> str:
+    return os.path.join(root, "d4rl", dataset_id(task, kind) + ".hdf5")
+
+
+def sac_dir(root: str, task: str) -> str:
+    return os.path.join(root, "sac", task)
+
+
+def make_task_env(task: str, episode_length: int):
+    if task not in TASKS:
+        raise PrefMMTInputError(f"unknown locomotion task {task!r}", field="task", expected=f"one of {TASKS}")
+    from prefmmt_jax.envs.locomotion import make_locomotion
+    return make_locomotion(task, episode_length=episode_length)
+
+
+def _env(task: str, preset: LocomotionPreset, env_factory: Optional[Callable] = None):
+    key = ("env", task, preset.episode_length, env_factory)
+    if key not in _COMPILED:
+        factory = env_factory or make_task_env
+        _COMPILED[key] = factory(task, preset.episode_length)
+    return _COMPILED[key]
+
+
+def _rollout_fns(task: str, preset: LocomotionPreset, env, n_envs: int):
+    key = ("rollout", task, preset.episode_length, tuple(preset.sac.hidden_dims), n_envs, id(env))
+    if key not in _COMPILED:
+        _COMPILED[key] = sac.make_rollout_fn(env, preset.sac.hidden_dims, n_envs, preset.episode_length,
+                                             preset.episode_length)
+    return _COMPILED[key]
+
+
+def base_attrs(task: str, kind: str, preset_name: str, seed: int, policy: str, recipe: str) -> Dict:
+    return {"env": dataset_id(task, kind), "task": task, "dataset": kind, "policy": policy,
+            "recipe": recipe, "preset": preset_name, "version": __version__, "seed": int(seed),
+            "synthetic": True, "source": "prefmmt_jax (MJX re-creation of D4RL's recipe; not D4RL data)",
+            "max_episode_steps": 1000}
+
+
+def to_d4rl(rows: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+    """Rollout / buffer rows -> D4RL keys."""
+    return {"observations": rows["observations"], "actions": rows["actions"], "rewards": rows["rewards"],
+            "next_observations": rows["next_observations"], "terminals": rows["terminals"],
+            "timeouts": rows["timeouts"], "infos/qpos": rows["qpos"], "infos/qvel": rows["qvel"],
+            "infos/action_log_probs": rows["log_probs"]}
+
+
+def collect(task: str, preset: LocomotionPreset, env, actor_params, n_transitions: int, key: jax.Array,
+            mode: int = sac.MODE_SAMPLE) -> Dict[str, np.ndarray]:
+    """``n_transitions`` rows (rounded down to a multiple of ``rollout_envs``) of the policy."""
+    lanes = preset.rollout_envs
+    steps = n_transitions // lanes
+    if steps < 1:
+        raise PrefMMTInputError(f"{n_transitions} transitions < {lanes} lanes", field="transitions",
+                                expected=f">= {lanes}")
+    reset, rollout = _rollout_fns(task, preset, env, lanes)
+    carry = reset(key)
+    parts: List[Dict] = []
+    for _ in range(-(-steps // preset.episode_length)):
+        carry, traj = rollout(actor_params, carry, jnp.int32(mode))
+        parts.append(jax.device_get(traj))
+    traj = {k: np.concatenate([p[k] for p in parts], axis=0)[:steps] for k in parts[0]}
+    traj.pop("episode_returns")
+    return sac.lanes_to_rows(traj)
+
+
+def episode_returns(rows: Dict[str, np.ndarray]) -> np.ndarray:
+    ends = np.flatnonzero(rows["terminals"] | rows["timeouts"])
+    sums = np.add.reduceat(rows["rewards"].astype(np.float64), np.concatenate([[0], ends[:-1] + 1]))
+    return sums
+
+
+def stitch(first: Dict[str, np.ndarray], second: Dict[str, np.ndarray], max_rows: int) -> Dict[str, np.ndarray]:
+    """D4RL's ``stitch_dataset.py``: file 1 cut after its last terminal/timeout, then file 2; cap."""
+    ends = np.flatnonzero(np.asarray(first["terminals"], bool) | np.asarray(first["timeouts"], bool))
+    if ends.size == 0:
+        raise PrefMMTInputError("the first dataset has no terminal or timeout to cut at",
+                                field="terminals/timeouts")
+    cut = int(ends[-1]) + 1
+    keys = [k for k in first if isinstance(first[k], np.ndarray) and first[k].ndim > 0
+            and k in second]
+    out = {k: np.concatenate([np.asarray(first[k])[:cut], np.asarray(second[k])])[:max_rows] for k in keys}
+    # a cap inside an episode truncates it: mark the new last row as a timeout (D4RL's cap does not)
+    if not (out["terminals"][-1] or out["timeouts"][-1]):
+        out["timeouts"] = out["timeouts"].copy()
+        out["timeouts"][-1] = True
+    return out
+
+
+def choose_medium(records: List[sac.CheckpointRecord], fraction: float) -> sac.CheckpointRecord:
+    """The checkpoint (final excluded) whose eval return is closest to ``fraction`` x the final one."""
+    if len(records) < 2:
+        raise PrefMMTInputError("need at least 2 checkpoints to pick a medium one", field="checkpoints",
+                                expected=">= 2 (n_chunks / checkpoint_every)")
+    target = fraction * records[-1].eval_return
+    return min(records[:-1], key=lambda r: abs(r.eval_return - target))
+
+
+def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str, manifest, seed: int,
+               env_factory: Optional[Callable] = None, progress: bool = True,
+               after_piece: Optional[Callable[[str], None]] = None) -> Dict[str, str]:
+    """All four datasets + references of one task, piece by piece through ``manifest``."""
+    cfg = preset.sac
+    if cfg.buffer_rows < preset.n_chunks * cfg.steps_per_chunk:
+        raise PrefMMTInputError("the replay buffer would wrap before training ends", field="buffer_rows",
+                                expected=f">= {preset.n_chunks * cfg.steps_per_chunk} (medium-replay needs it)")
+    cfg = dataclasses.replace(cfg, episode_length=preset.episode_length)
+    key = jax.random.PRNGKey(seed)
+    sac_key, med_key, exp_key, ref_key = jax.random.split(jax.random.fold_in(key, TASKS.index(task)), 4)
+    h_sac = recipe_hash("sac", task, preset_name, preset, seed)
+    ckdir = sac_dir(root, task)
+    summary_path = os.path.join(ckdir, "checkpoints.json")
+    mr_path = dataset_path(root, task, "medium-replay")
+    done = lambda name: after_piece(name) if after_piece is not None else None
+    env = None
+
+    def get_env():
+        nonlocal env
+        if env is None:
+            env = _env(task, preset, env_factory)
+        return env
+
+    def build_sac():
+        records: List[sac.CheckpointRecord] = []
+        e = get_env()
+        eval_key, init_key = jax.random.split(jax.random.fold_in(sac_key, 7))
+        # Share one compiled rollout between evaluation, SAC's first reset and data collection
+        # when the lane counts agree (each MJX function costs 20-60 s to compile on CPU).
+        eval_fns = _rollout_fns(task, preset, e, preset.eval_episodes)
+        evaluate = sac.make_evaluator(e, cfg, preset.eval_episodes, eval_key, rollout_fns=eval_fns)
+        start = None
+        if cfg.n_envs == preset.eval_episodes:
+            start = eval_fns[0](init_key).env_state
+        state, records, history = sac.train_sac(
+            e, cfg, preset.sac_hparams, sac_key, preset.n_chunks, preset.checkpoint_every,
+            checkpoint_dir=ckdir, evaluate=evaluate, progress=progress, desc=f"SAC {task}",
+            env_state=start)
+        medium = choose_medium(records, preset.medium_fraction)
+        rows = sac.export_buffer(state.buffer, rows=medium.env_steps)
+        attrs = base_attrs(task, "medium-replay", preset_name, seed,
+                           f"SAC replay buffer up to checkpoint {medium.index}", "replay buffer up to the medium checkpoint")
+        attrs.update(medium_checkpoint=medium.index, medium_eval_return=medium.eval_return,
+                     expert_eval_return=records[-1].eval_return, quality_note=preset.policy_quality_note)
+        write_d4rl_hdf5(mr_path, to_d4rl(rows), attrs)
+        summary = {"task": task, "checkpoints": [dataclasses.asdict(r) for r in records],
+                   "medium_index": medium.index, "expert_index": records[-1].index,
+                   "sac_config": cfg.to_dict(), "final_metrics": history[-1]}
+        for r in summary["checkpoints"]:
+            r["path"] = os.path.relpath(r["path"], root) if r["path"] else None
+        atomic_write_bytes(summary_path, json.dumps(summary, indent=1).encode())
+        return {"medium_index": medium.index, "medium_eval_return": medium.eval_return,
+                "expert_eval_return": records[-1].eval_return}
+
+    manifest.run(f"{task}/sac+medium-replay", h_sac, [summary_path, mr_path], build_sac)
+    done(f"{task}/sac+medium-replay")
+    with open(summary_path, "r", encoding="utf-8") as handle:
+        summary = json.load(handle)
+    ckpts = summary["checkpoints"]
+
+    def actor_of(index: int):
+        e = get_env()
+        return sac.load_actor_params(os.path.join(root, ckpts[index]["path"]), e.observation_size,
+                                     e.action_size, cfg.hidden_dims)
+
+    def build_rollout(kind: str, index: int, n: int, rkey):
+        def build():
+            rows = collect(task, preset, get_env(), actor_of(index), n, rkey, sac.MODE_SAMPLE)
+            attrs = base_attrs(task, kind, preset_name, seed, f"SAC checkpoint {index} (sampled actions)",
+                               f"{kind}: rollouts of the {'final' if kind == 'expert' else 'medium'} policy")
+            rets = episode_returns(rows)
+            attrs.update(checkpoint=index, checkpoint_eval_return=ckpts[index]["eval_return"],
+                         mean_episode_return=float(rets.mean()), n_episodes=int(len(rets)),
+                         quality_note=preset.policy_quality_note)
+            write_d4rl_hdf5(dataset_path(root, task, kind), to_d4rl(rows), attrs)
+            return {"mean_episode_return": float(rets.mean()), "n_episodes": int(len(rets))}
+        return build
+
+    for kind, index, n, rkey in (("medium", summary["medium_index"], preset.medium_transitions, med_key),
+                                 ("expert", summary["expert_index"], preset.expert_transitions, exp_key)):
+        manifest.run(f"{task}/{kind}", recipe_hash(kind, h_sac, n, preset.rollout_envs),
+                     [dataset_path(root, task, kind)], build_rollout(kind, index, n, rkey))
+        done(f"{task}/{kind}")
+
+    me_path = dataset_path(root, task, "medium-expert")
+
+    def build_me():
+        med = load_d4rl_hdf5(dataset_path(root, task, "medium"))
+        exp = load_d4rl_hdf5(dataset_path(root, task, "expert"))
+        rows = stitch(med, exp, preset.medium_expert_max)
+        attrs = base_attrs(task, "medium-expert", preset_name, seed, "medium + expert",
+                           "D4RL stitch: medium cut at its last terminal/timeout, then expert, capped")
+        attrs.update(cap=preset.medium_expert_max, quality_note=preset.policy_quality_note)
+        write_d4rl_hdf5(me_path, rows, attrs)
+
+    manifest.run(f"{task}/medium-expert", recipe_hash("medium-expert", h_sac, preset.medium_transitions,
+                                                      preset.expert_transitions, preset.medium_expert_max),
+                 [me_path], build_me)
+    done(f"{task}/medium-expert")
+
+    ref_path = os.path.join(root, "references", f"{task}.json")
+
+    def build_refs():
+        e = get_env()
+        n_ep = preset.reference_episodes
+        reset, rollout = _rollout_fns(task, preset, e, n_ep)
+        params = actor_of(summary["expert_index"])
+        out = {}
+        for name, mode in (("random", sac.MODE_UNIFORM), ("expert", sac.MODE_DETERMINISTIC)):
+            _, traj = rollout(params, reset(ref_key), jnp.int32(mode))
+            out[name] = float(np.mean(sac.first_episode_returns(jax.device_get(traj))))
+        entry = {"random": out["random"], "expert": out["expert"], "n_episodes": n_ep,
+                 "preset": preset_name, "episode_length": preset.episode_length,
+                 "note": ("random = uniform actions; expert = final SAC checkpoint, deterministic; "
+                          f"measured in our MJX env. {preset.policy_quality_note}")}
+        if entry["expert"] <= entry["random"]:
+            entry["note"] += " WARNING: expert did not beat random in this preset"
+        atomic_write_bytes(ref_path, json.dumps(entry, indent=1).encode())
+        return entry
+
+    manifest.run(f"{task}/references", recipe_hash("references", h_sac, preset.reference_episodes),
+                 [ref_path], build_refs)
+    done(f"{task}/references")
+    return {kind: dataset_path(root, task, kind) for kind in DATASETS} | {"references": ref_path}

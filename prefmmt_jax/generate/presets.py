@@ -1,0 +1,149 @@
+"""Build presets: how big each dataset is and how long SAC trains (``test`` < ``tiny`` < ``full``).
+
+``full`` follows D4RL's sizes (1M medium / expert, medium-replay = SAC's buffer up to the medium
+checkpoint, medium-expert = both stitched, capped at 2M) and is meant for a GPU.
+``tiny`` builds hopper + walker2d + 4 MetaWorld tasks on 2 CPU cores in a few minutes: SAC runs
+only briefly, so its "expert" is the last checkpoint of a short run and "medium" an earlier one
+(their quality gap is measured and recorded in every file's attrs; ``policy_quality_note``).
+``test`` is smaller still, for the test suite.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from typing import Any, Dict, Optional, Tuple
+
+from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.rl.sac import SACConfig, SACHparams
+
+LOCOMOTION_QUERY_LEN = 100   # PT's D4RL query length
+METAWORLD_QUERY_LEN = 50     # see docs: 500-step episodes with static tails after success
+RECIPE_VERSION = "1"
+
+
+@dataclasses.dataclass(frozen=True)
+class LocomotionPreset:
+    sac: SACConfig
+    sac_hparams: SACHparams
+    n_chunks: int                 # SAC chunks in total (chunk = sac.steps_per_chunk env steps)
+    checkpoint_every: int         # chunks between checkpoints (each is evaluated)
+    eval_episodes: int
+    rollout_envs: int             # lanes for dataset collection
+    medium_transitions: int       # D4RL: 1M
+    expert_transitions: int       # D4RL: 1M
+    medium_expert_max: int        # D4RL stitch cap: 2M
+    episode_length: int = 1000    # D4RL's time limit (kept in every preset)
+    medium_fraction: float = 1.0 / 3.0   # medium = checkpoint closest to this x final eval return
+    reference_episodes: int = 10
+    policy_quality_note: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class MetaWorldPreset:
+    noise_levels: Tuple[float, ...] = (0.1, 0.3, 0.5, 1.0)
+    episodes_per_level: int = 4       # per noise level; the uniform-random policy gets the same
+    include_random: bool = True
+    n_envs: int = 4                   # episodes stepped side by side
+    episode_length: int = 500
+    reference_episodes: int = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class LabelPreset:
+    n_pairs: int = 1000                # one pool; 100 / 500 / 1000 are PT's "last K" of it
+    num_query_options: Tuple[int, ...] = (100, 500, 1000)
+    seed: int = 0
+    # None = 100 (PT). The `test` preset's barely trained hopper falls within ~40 steps, so no
+    # episode is longer than 100 there.
+    locomotion_query_len: Optional[int] = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    name: str
+    locomotion: LocomotionPreset
+    metaworld: MetaWorldPreset
+    labels: LabelPreset
+    seed: int = 0
+
+
+def _sac_full():
+    # 16 lanes x 62.5k env steps = 1M transitions, one update per transition (UTD 1).
+    return SACConfig(n_envs=16, buffer_rows=62_500, batch_size=256, hidden_dims=(256, 256),
+                     steps_per_chunk=500, updates_per_step=16, random_steps=625, learning_starts=10_000)
+
+
+PRESETS: Dict[str, Preset] = {
+    "full": Preset(
+        name="full",
+        locomotion=LocomotionPreset(
+            sac=_sac_full(), sac_hparams=SACHparams(), n_chunks=125, checkpoint_every=5,
+            eval_episodes=10, rollout_envs=100, medium_transitions=1_000_000,
+            expert_transitions=1_000_000, medium_expert_max=2_000_000, reference_episodes=100,
+            policy_quality_note="expert = SAC after 1M transitions; medium = checkpoint closest to "
+                                "1/3 of its eval return (D4RL's recipe)"),
+        metaworld=MetaWorldPreset(episodes_per_level=200, n_envs=20, reference_episodes=50),
+        labels=LabelPreset(n_pairs=1000),
+    ),
+    "tiny": Preset(
+        name="tiny",
+        locomotion=LocomotionPreset(
+            sac=SACConfig(n_envs=8, buffer_rows=3_000, batch_size=128, hidden_dims=(64, 64),
+                          steps_per_chunk=250, updates_per_step=4, random_steps=100,
+                          learning_starts=1_000),
+            sac_hparams=SACHparams(actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3),
+            # every rollout (eval, data, references) uses 8 lanes: one compiled function
+            n_chunks=12, checkpoint_every=2, eval_episodes=8, rollout_envs=8,
+            medium_transitions=16_000, expert_transitions=16_000, medium_expert_max=32_000,
+            reference_episodes=8,
+            policy_quality_note="tiny CPU preset: SAC ran only 24k transitions, so 'expert' is the "
+                                "last checkpoint of a short run and 'medium' the checkpoint closest "
+                                "to 1/3 of its return -- different training stages, not D4RL quality"),
+        metaworld=MetaWorldPreset(episodes_per_level=4, n_envs=4, reference_episodes=4),
+        labels=LabelPreset(n_pairs=1000),
+    ),
+    "test": Preset(
+        name="test",
+        locomotion=LocomotionPreset(
+            sac=SACConfig(n_envs=4, buffer_rows=600, batch_size=64, hidden_dims=(32, 32),
+                          steps_per_chunk=100, updates_per_step=2, random_steps=50,
+                          learning_starts=200),
+            sac_hparams=SACHparams(actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3),
+            n_chunks=4, checkpoint_every=2, eval_episodes=4, rollout_envs=4,
+            medium_transitions=1_600, expert_transitions=1_600, medium_expert_max=3_000,
+            episode_length=400, reference_episodes=4,
+            policy_quality_note="test preset: a few hundred SAC steps; only checks the plumbing"),
+        metaworld=MetaWorldPreset(noise_levels=(0.1,), episodes_per_level=2, n_envs=2,
+                                  episode_length=500, reference_episodes=2),
+        labels=LabelPreset(n_pairs=40, num_query_options=(10, 20, 40), locomotion_query_len=20),
+    ),
+}
+
+
+def get_preset(name: str) -> Preset:
+    if name not in PRESETS:
+        raise PrefMMTInputError(f"unknown preset {name!r}", field="preset", expected=f"one of {sorted(PRESETS)}")
+    return PRESETS[name]
+
+
+def _jsonable(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if hasattr(obj, "item"):
+        return obj.item()
+    return obj
+
+
+def recipe_dict(*parts: Any) -> Dict[str, Any]:
+    return {"version": RECIPE_VERSION, "parts": [_jsonable(p) for p in parts]}
+
+
+def recipe_hash(*parts: Any) -> str:
+    """A stable hash of everything that determines a piece's output (configs, seed, version)."""
+    blob = json.dumps(recipe_dict(*parts), sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]

@@ -1,0 +1,245 @@
+"""Dataset recipes: hopper (MJX, `test` preset) and one MetaWorld task build, validate, resume."""
+import json
+import os
+
+import numpy as np
+import pytest
+
+from prefmmt_jax.data.d4rl import (dones_float, load_d4rl_hdf5, qlearning_dataset, trajectory_ids,
+                                   validate_episodes)
+from prefmmt_jax.data.labels import load_labels, load_pt_labels
+from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.generate import api, locomotion, preferences
+from prefmmt_jax.generate.manifest import Manifest
+from prefmmt_jax.generate.presets import get_preset
+
+PRESET = get_preset("test")
+LOCO = PRESET.locomotion
+# The recipe is env-agnostic; by default the tests run it on the pure-JAX point mass of
+# test_sac.py (compiles in seconds). PREFMMT_TEST_MJX=1 runs it on MJX hopper instead
+# (3 MJX compiles: minutes on 2 CPU cores). bench_datasets.py --quick also builds hopper.
+USE_MJX = os.environ.get("PREFMMT_TEST_MJX") == "1"
+
+
+def _toy_factory(task, episode_length):
+    from prefmmt_jax.envs.wrappers import EpisodeLimit
+    from test_sac import PointMass
+
+    class LongPointMass(PointMass):  # the recipe's episode_length replaces the point mass's 40
+        @property
+        def episode_length(self):
+            return episode_length
+
+    return LongPointMass()
+
+
+ENV_FACTORY = None if USE_MJX else _toy_factory
+OBS_DIM, ACT_DIM, NQ, NV = (11, 3, 6, 6) if USE_MJX else (3, 1, 2, 1)
+
+
+class Killed(RuntimeError):
+    pass
+
+
+@pytest.fixture(scope="module")
+def hopper_build(tmp_path_factory):
+    """Build hopper with a simulated kill after the first piece, then resume."""
+    cache = tmp_path_factory.mktemp("cache")
+    seen = []
+
+    def kill_after_first(name):
+        seen.append(name)
+        raise Killed(name)
+
+    with pytest.raises(Killed):
+        api.build("test", ["hopper-medium-replay", "hopper-medium-expert"], cache, progress=False,
+                  after_piece=kill_after_first, env_factory=ENV_FACTORY)
+    root = os.path.join(cache, "test")
+    first = Manifest(root)
+    assert list(first.pieces) == ["hopper/sac+medium-replay"]
+    finished_at = first.pieces["hopper/sac+medium-replay"]["finished"]
+    mr_mtime = os.path.getmtime(locomotion.dataset_path(root, "hopper", "medium-replay"))
+    assert not os.path.exists(locomotion.dataset_path(root, "hopper", "medium"))
+    results = api.build("test", ["hopper-medium-replay", "hopper-medium-expert"], cache, progress=False,
+                        env_factory=ENV_FACTORY)
+    return {"cache": cache, "root": root, "results": results, "finished_at": finished_at,
+            "mr_mtime": mr_mtime, "killed_after": seen}
+
+
+def test_resume_skips_finished_piece(hopper_build):
+    root = hopper_build["root"]
+    manifest = Manifest(root)
+    assert manifest.pieces["hopper/sac+medium-replay"]["finished"] == hopper_build["finished_at"]
+    assert os.path.getmtime(locomotion.dataset_path(root, "hopper", "medium-replay")) == hopper_build["mr_mtime"]
+    for piece in ("hopper/medium", "hopper/expert", "hopper/medium-expert", "hopper/references",
+                  "labels/hopper-medium-replay-v2", "labels/hopper-medium-expert-v2"):
+        assert piece in manifest.pieces
+    # a third run does nothing new
+    stamps = {k: v["finished"] for k, v in manifest.pieces.items()}
+    api.build("test", ["hopper-medium-replay"], hopper_build["cache"], progress=False, env_factory=ENV_FACTORY)
+    assert {k: v["finished"] for k, v in Manifest(root).pieces.items()} == stamps
+    # no temporary files left behind
+    leftovers = [f for _, _, files in os.walk(root) for f in files if f.endswith(".tmp")]
+    assert leftovers == []
+
+
+@pytest.mark.parametrize("kind", locomotion.DATASETS)
+def test_locomotion_files_validate(hopper_build, kind):
+    path = locomotion.dataset_path(hopper_build["root"], "hopper", kind)
+    data = load_d4rl_hdf5(path, obs_dim=OBS_DIM, act_dim=ACT_DIM)
+    n = data["observations"].shape[0]
+    assert data["observations"].dtype == np.float32 and data["terminals"].dtype == bool
+    assert data["timeouts"].dtype == bool and data["infos/action_log_probs"].shape == (n,)
+    assert data["infos/qpos"].shape == (n, NQ) and data["infos/qvel"].shape == (n, NV)
+    # the stored physics state matches the observation of the same row
+    if USE_MJX:   # hopper obs = qpos[1:] ++ clip(qvel)
+        np.testing.assert_allclose(data["observations"][:, :5], data["infos/qpos"][:, 1:], atol=1e-5)
+    else:         # point mass obs = (x, v, g), qpos = (x, g)
+        np.testing.assert_allclose(data["observations"][:, 0], data["infos/qpos"][:, 0], atol=1e-6)
+    report = validate_episodes(data, max_episode_steps=LOCO.episode_length, strict=True, file=path)
+    assert report["last_row_is_end"]
+    lengths = np.asarray(report["episode_lengths"])
+    assert lengths.max() <= LOCO.episode_length
+    attrs = data["attrs"]
+    assert attrs["synthetic"] is True or attrs["synthetic"] == 1
+    for key in ("env", "policy", "recipe", "version", "seed"):
+        assert key in attrs, key
+    assert attrs["env"] == f"hopper-{kind}-v2"
+    assert np.isfinite(data["infos/action_log_probs"]).all()
+
+
+def test_dataset_sizes_follow_recipe(hopper_build):
+    root = hopper_build["root"]
+    with open(os.path.join(root, "sac", "hopper", "checkpoints.json")) as handle:
+        summary = json.load(handle)
+    medium_steps = summary["checkpoints"][summary["medium_index"]]["env_steps"]
+    mr = load_d4rl_hdf5(locomotion.dataset_path(root, "hopper", "medium-replay"))
+    assert mr["rewards"].shape[0] == medium_steps * LOCO.sac.n_envs
+    med = load_d4rl_hdf5(locomotion.dataset_path(root, "hopper", "medium"))
+    exp = load_d4rl_hdf5(locomotion.dataset_path(root, "hopper", "expert"))
+    me = load_d4rl_hdf5(locomotion.dataset_path(root, "hopper", "medium-expert"))
+    assert med["rewards"].shape[0] == LOCO.medium_transitions
+    assert me["rewards"].shape[0] == min(LOCO.medium_expert_max, med["rewards"].shape[0] + exp["rewards"].shape[0])
+    np.testing.assert_array_equal(me["observations"][:1600], med["observations"])
+    np.testing.assert_array_equal(me["observations"][1600:], exp["observations"][:me["rewards"].shape[0] - 1600])
+    assert summary["expert_index"] == len(summary["checkpoints"]) - 1
+    refs = json.load(open(os.path.join(root, "references", "hopper.json")))
+    assert {"random", "expert", "n_episodes"} <= set(refs)
+
+
+@pytest.mark.parametrize("kind", locomotion.DATASETS[:1] + locomotion.DATASETS[3:])
+def test_labels_index_qlearning_arrays_within_episodes(hopper_build, kind):
+    entry = hopper_build["results"][f"hopper-{kind}"]
+    data = load_d4rl_hdf5(entry["hdf5"])
+    q = qlearning_dataset(data)
+    episode, _ = trajectory_ids(dones_float(q))
+    ql = entry["labels"]["query_len"]
+    assert ql == PRESET.labels.locomotion_query_len == 20   # 100 in tiny / full
+    for teacher in ("synthetic", "scripted"):
+        labels = load_labels(entry["labels"][teacher]["npz"])
+        pt = load_pt_labels(entry["labels"][teacher]["pt_dir"], trust_pickle=True)
+        np.testing.assert_array_equal(pt.indices_1, labels.indices_1)
+        np.testing.assert_array_equal(pt.labels, labels.labels)
+        assert len(labels) == PRESET.labels.n_pairs
+        assert labels.metadata["synthetic"] is True and labels.metadata["teacher"] == teacher
+        for idx in (labels.indices_1, labels.indices_2):
+            assert idx.min() >= 0 and (idx + ql).max() <= len(q["rewards"])
+            assert (episode[idx] == episode[idx + ql - 1]).all()
+    # the scripted teacher is PT's rule on the qlearning rewards
+    scripted = load_labels(entry["labels"]["scripted"]["npz"])
+    r = q["rewards"].astype(np.float64)
+    s1 = np.array([r[i:i + ql].sum() for i in scripted.indices_1])
+    s2 = np.array([r[i:i + ql].sum() for i in scripted.indices_2])
+    np.testing.assert_array_equal(scripted.labels[:, 1], (s1 < s2).astype(np.float32))
+
+
+def test_kill_inside_label_piece_is_redone(hopper_build, monkeypatch, tmp_path):
+    """A crash after some label files were written leaves the piece unrecorded; rerun redoes it."""
+    import shutil
+    cache = tmp_path / "copy"
+    shutil.copytree(hopper_build["cache"], cache)
+    root = os.path.join(cache, "test")
+    m = Manifest(root)
+    del m.pieces["labels/hopper-medium-replay-v2"]
+    m.save()
+    calls = []
+    real = preferences.save_labels
+
+    def crash(path, labels):
+        calls.append(path)
+        raise Killed(path)
+
+    monkeypatch.setattr(preferences, "save_labels", crash)
+    with pytest.raises(Killed):
+        api.build("test", ["hopper-medium-replay"], cache, progress=False, env_factory=ENV_FACTORY)
+    assert "labels/hopper-medium-replay-v2" not in Manifest(root).pieces
+    monkeypatch.setattr(preferences, "save_labels", real)
+    api.build("test", ["hopper-medium-replay"], cache, progress=False, env_factory=ENV_FACTORY)
+    assert "labels/hopper-medium-replay-v2" in Manifest(root).pieces
+    assert len(calls) == 1
+
+
+def test_metaworld_tiny_task_has_successes_and_failures(tmp_path, capsys):
+    from prefmmt_jax.generate import cli
+
+    assert cli.main(["--preset", "test", "--tasks", "drawer-open", "--out", str(tmp_path),
+                     "--no-progress", "--no-compile-cache"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["tasks"]["drawer-open"]["hdf5"].endswith("drawer-open.hdf5")
+    stamp = Manifest(os.path.join(tmp_path, "test")).pieces["drawer-open/dataset"]["finished"]
+    res = api.ensure_task_data("drawer-open", "test", tmp_path, progress=False)   # found, not rebuilt
+    assert Manifest(res["root"]).pieces["drawer-open/dataset"]["finished"] == stamp
+    data = load_d4rl_hdf5(res["hdf5"], obs_dim=39, act_dim=4)
+    n_eps = (len(PRESET.metaworld.noise_levels) + 1) * PRESET.metaworld.episodes_per_level
+    assert data["rewards"].shape[0] == n_eps * 500
+    assert data["timeouts"].sum() == n_eps and not data["terminals"].any()
+    success = data["infos/success"].reshape(n_eps, 500).max(axis=1)
+    noise = data["infos/noise"].reshape(n_eps, 500)[:, 0]
+    assert success[noise >= 0].max() == 1.0      # the (lightly noisy) scripted expert succeeds
+    assert success[noise < 0].max() == 0.0       # the random policy does not
+    assert np.abs(data["observations"][:, 36:39]).sum() > 0    # goal visible
+    report = validate_episodes(data, max_episode_steps=500, strict=True)
+    assert report["n_episodes"] == n_eps
+    labels = load_labels(res["labels"]["synthetic"]["npz"])
+    assert labels.query_len == 50 and len(labels) == PRESET.labels.n_pairs
+    raw = labels.raw
+    assert (raw == 0).any() and (raw == 1).any()
+    q = qlearning_dataset(data)
+    episode, _ = trajectory_ids(dones_float(q))
+    assert (episode[labels.indices_1] == episode[labels.indices_1 + 49]).all()
+
+
+def test_bad_task_names_rejected():
+    with pytest.raises(PrefMMTInputError, match="unknown task"):
+        api.parse_task("halfcheetah-medium")
+    with pytest.raises(PrefMMTInputError, match="names no dataset"):
+        api.ensure_task_data("hopper", "test", "/nonexistent")
+    assert api.parse_task("hopper-medium-replay-v2") == ("locomotion", "hopper", "medium-replay")
+    assert api.parse_task("metaworld_sweep-into-v2") == ("metaworld", "sweep-into", None)
+
+
+def test_stitch_cuts_first_file_at_last_end():
+    first = {"observations": np.arange(6.0)[:, None], "terminals": np.array([0, 0, 1, 0, 0, 0], bool),
+             "timeouts": np.zeros(6, bool), "rewards": np.zeros(6)}
+    second = {"observations": 10 + np.arange(4.0)[:, None], "terminals": np.zeros(4, bool),
+              "timeouts": np.array([0, 0, 0, 1], bool), "rewards": np.zeros(4)}
+    out = locomotion.stitch(first, second, max_rows=6)
+    np.testing.assert_array_equal(out["observations"][:, 0], [0, 1, 2, 10, 11, 12])
+    assert out["timeouts"][-1]           # the cap truncated an episode
+    with pytest.raises(PrefMMTInputError, match="terminal"):
+        locomotion.stitch({**first, "terminals": np.zeros(6, bool)}, second, 10)
+
+
+def test_manifest_merges_entries_of_two_writers(tmp_path):
+    a, b = Manifest(tmp_path), Manifest(tmp_path)
+    (tmp_path / "x.txt").write_text("x")
+    (tmp_path / "y.txt").write_text("y")
+    a.record("x", "h1", ["x.txt"])
+    b.record("y", "h2", ["y.txt"])          # b never saw x: it must not drop it
+    fresh = Manifest(tmp_path)
+    assert fresh.is_done("x", "h1") and fresh.is_done("y", "h2")
+    assert not fresh.is_done("x", "other-hash")
+    os.remove(tmp_path / "x.txt")
+    assert not Manifest(tmp_path).is_done("x", "h1")   # a missing output means not done
+    with pytest.raises(PrefMMTInputError, match="did not write"):
+        a.record("z", "h3", ["z.txt"])

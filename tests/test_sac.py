@@ -1,0 +1,147 @@
+"""SAC on a tiny pure-JAX env: it learns, its buffer exports as D4RL rows, checkpoints round-trip."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from prefmmt_jax.envs.base import Env, EnvState
+from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.rl import sac
+
+
+@struct.dataclass
+class PointState:
+    qpos: jax.Array
+    qvel: jax.Array
+
+
+class PointMass(Env):
+    """1-D point mass that must reach a goal g (shown in the obs) and stay there.
+
+    obs = (x, v, g); reward = 1 - |x - g| (1 at the goal); leaving |x| > 2 terminates.
+    The optimal return over 40 steps is about 30; doing nothing gives about 1 - E|x0 - g| ~ 0.3
+    per step, i.e. ~12; random actions drift and score ~10.
+    """
+
+    @property
+    def observation_size(self):
+        return 3
+
+    @property
+    def action_size(self):
+        return 1
+
+    @property
+    def episode_length(self):
+        return 40
+
+    def reset(self, key):
+        x_key, g_key, carry = jax.random.split(key, 3)
+        x = jax.random.uniform(x_key, (1,), minval=-1.0, maxval=1.0)
+        g = jax.random.uniform(g_key, (1,), minval=-1.0, maxval=1.0)
+        ps = PointState(qpos=jnp.concatenate([x, g]), qvel=jnp.zeros((1,)))
+        zero = jnp.zeros((), jnp.float32)
+        return EnvState(pipeline_state=ps, obs=self._obs(ps), reward=zero, done=zero, truncated=zero,
+                        metrics={}, info={"steps": jnp.zeros((), jnp.int32), "rng": carry})
+
+    @staticmethod
+    def _obs(ps):
+        return jnp.concatenate([ps.qpos[:1], ps.qvel, ps.qpos[1:]])
+
+    def step(self, state, action):
+        a = jnp.clip(action, -1.0, 1.0)
+        ps = state.pipeline_state
+        v = 0.8 * ps.qvel + 0.2 * a
+        x = ps.qpos[:1] + 0.2 * v
+        new = PointState(qpos=jnp.concatenate([x, ps.qpos[1:]]), qvel=v)
+        reward = (1.0 - jnp.abs(x[0] - ps.qpos[1])).astype(jnp.float32)
+        done = (jnp.abs(x[0]) > 2.0).astype(jnp.float32)
+        return state.replace(pipeline_state=new, obs=self._obs(new), reward=reward, done=done,
+                             info={**state.info, "steps": state.info["steps"] + 1})
+
+
+CONFIG = sac.SACConfig(n_envs=8, buffer_rows=2000, batch_size=128, hidden_dims=(64, 64),
+                       steps_per_chunk=50, updates_per_step=4, random_steps=25, learning_starts=400)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    env = PointMass()
+    ckpt_dir = tmp_path_factory.mktemp("sac_ckpt")
+    hp = sac.SACHparams(actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3)
+    state, records, history = sac.train_sac(env, CONFIG, hp, jax.random.PRNGKey(0), n_chunks=24,
+                                            checkpoint_every=4, checkpoint_dir=str(ckpt_dir),
+                                            progress=False)
+    return env, state, records, history
+
+
+def test_sac_learns_point_mass(trained):
+    env, state, records, _ = trained
+    # Untrained (checkpoint 0 is after 200 env steps, 100 of them random): the deterministic
+    # policy of a fresh net; the last checkpoint must be near the goal most of the time.
+    first, last = records[0].eval_return, records[-1].eval_return
+    assert last > 27.0, [r.eval_return for r in records]
+    assert last > first + 5.0, (first, last)
+    assert int(state.updates) == (24 * 50 - 400 // 8) * 4 + 4  # updates start once 400 transitions are in
+    assert np.isfinite(float(state.log_alpha))
+
+
+def test_entropy_is_tuned(trained):
+    _, state, _, history = trained
+    # alpha starts at 1 and must move (it falls as the policy's entropy exceeds the target early on)
+    assert abs(history[-1]["alpha"] - 1.0) > 0.1
+
+
+def test_buffer_export_is_d4rl_rows(trained):
+    _, state, records, _ = trained
+    rows = records[1].env_steps
+    data = sac.export_buffer(state.buffer, rows=rows)
+    n = rows * CONFIG.n_envs
+    assert data["observations"].shape == (n, 3) and data["actions"].shape == (n, 1)
+    assert data["qpos"].shape == (n, 2) and data["qvel"].shape == (n, 1)
+    term, tout = data["terminals"], data["timeouts"]
+    # every lane ends in an episode end; inside a lane the next row continues the same episode
+    assert (term | tout)[rows - 1::rows].all()
+    cont = ~(term | tout)[:-1]
+    assert np.allclose(data["next_observations"][:-1][cont], data["observations"][1:][cont], atol=1e-6)
+    # episodes run 40 steps unless they terminate, so timeouts appear every 40 rows of a lane
+    lane0_timeouts = np.flatnonzero(tout[:rows])
+    assert set(np.arange(39, rows - 1, 40)).issubset(set(lane0_timeouts.tolist()))
+    # obs is rebuilt from the stored physics state: x = qpos[0], v = qvel, g = qpos[1]
+    assert np.allclose(data["observations"][:, 0], data["qpos"][:, 0])
+    assert np.allclose(data["observations"][:, 2], data["qpos"][:, 1])
+    # sampled actions' log-probs: random-phase rows carry log(1/2)
+    assert np.allclose(data["log_probs"][:CONFIG.random_steps], -np.log(2.0))
+    assert np.isfinite(data["log_probs"]).all()
+    with pytest.raises(PrefMMTInputError, match="rows"):
+        sac.export_buffer(state.buffer, rows=int(state.buffer.rows_written) + 1)
+
+
+def test_checkpoint_round_trip(trained):
+    env, state, records, _ = trained
+    params = sac.load_actor_params(records[-1].path, 3, 1, CONFIG.hidden_dims)
+    obs = jnp.linspace(-1, 1, 9).reshape(3, 3)
+    actor = sac.TanhGaussianPolicy(hidden_dims=CONFIG.hidden_dims, action_dim=1)
+    np.testing.assert_allclose(actor.deterministic(params, obs), actor.deterministic(state.actor_params, obs))
+    with pytest.raises(PrefMMTInputError, match="act_dim 2"):
+        sac.load_actor_params(records[-1].path, 3, 2, CONFIG.hidden_dims)
+
+
+def test_rollout_modes_and_determinism():
+    env = PointMass()
+    reset, rollout = sac.make_rollout_fn(env, (16,), n_envs=4, n_steps=45)
+    actor = sac.TanhGaussianPolicy(hidden_dims=(16,), action_dim=1)
+    params = actor.init_params(jax.random.PRNGKey(1), 3)
+    carry = reset(jax.random.PRNGKey(2))
+    _, t_uni = rollout(params, carry, jnp.int32(sac.MODE_UNIFORM))
+    _, t_uni2 = rollout(params, carry, jnp.int32(sac.MODE_UNIFORM))
+    np.testing.assert_array_equal(np.asarray(t_uni["actions"]), np.asarray(t_uni2["actions"]))
+    _, t_det = rollout(params, carry, jnp.int32(sac.MODE_DETERMINISTIC))
+    det = actor.deterministic(params, t_det["observations"])
+    np.testing.assert_allclose(np.asarray(t_det["actions"]), np.asarray(det), atol=1e-6)
+    # uniform actions spread over [-1, 1]; their log-prob is log(1/2) per dim
+    assert float(jnp.std(t_uni["actions"])) > 0.4
+    assert np.allclose(np.asarray(t_uni["log_probs"]), -np.log(2.0))
+    rets = sac.first_episode_returns(t_det)
+    assert rets.shape == (4,)
