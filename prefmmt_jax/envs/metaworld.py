@@ -1,0 +1,212 @@
+"""MetaWorld v3 tasks on CPU MuJoCo, batched with a gymnasium vector env.
+
+Tasks: ``sweep-into``, ``drawer-open``, ``button-press``, ``window-close`` (metaworld 3.0.0, ``-v3``
+classes; PrefMMT used ``-v2``, whose reward shaping and resets differ in details).
+
+Settings (fixed, shared by data generation and evaluation):
+  * random object / goal position at every reset (``_freeze_rand_vec = False``), drawn from the
+    env's own seeded generator (``seeded_rand_vec = True``) so a seed fixes the whole run;
+  * **goal visible**: ``_partially_observable = False``, so obs[36:39] holds the goal position.
+    The PrefMMT release left it True (goal slots zeroed); we expose it, as CPL and IPL did,
+    because with random goals per reset a goal-blind policy cannot know where to go;
+  * 500-step episodes (``max_path_length``); MetaWorld never terminates on success;
+  * episode success = max over the episode of ``info["success"]``.
+
+``MetaWorldBatch`` runs ``n_envs`` episodes side by side (``SyncVectorEnv`` by default; measured
+on 2 cores: see ``experiments/bench_mjx_envs.py --metaworld``). Sub-env ``i`` is seeded from
+(seed, i), so a batch is deterministic per seed.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Callable, Optional
+
+import numpy as np
+
+from prefmmt_jax.errors import PrefMMTInputError
+
+TASKS = ("sweep-into", "drawer-open", "button-press", "window-close")
+EPISODE_LENGTH = 500
+OBS_DIM = 39
+ACT_DIM = 4
+GOAL_SLICE = slice(36, 39)
+
+
+def canonical_metaworld_task(name: str) -> str:
+    """``metaworld_sweep-into-v2`` / ``sweep-into-v3`` / ``sweep-into`` -> ``sweep-into``."""
+    base = name
+    if base.startswith("metaworld_"):
+        base = base[len("metaworld_"):]
+    for suffix in ("-v3", "-v2", "-v1"):
+        if base.endswith(suffix):
+            base = base[: -len(suffix)]
+    if base not in TASKS:
+        raise PrefMMTInputError(f"unknown MetaWorld task {name!r}", field="task",
+                                expected=f"one of {list(TASKS)}")
+    return base
+
+
+def sub_env_seed(seed: int, index: int) -> int:
+    """A distinct, reproducible 31-bit seed for sub-env ``index`` of a batch seeded ``seed``."""
+    return int(np.random.SeedSequence([int(seed) % (2 ** 32), int(index)]).generate_state(1)[0] >> 1)
+
+
+def _gym():
+    import gymnasium
+
+    return gymnasium
+
+
+def make_metaworld_env(task: str, seed: int = 0, index: int = 0):
+    """One goal-visible, randomly reset, seeded MetaWorld v3 env in a 500-step ``TimeLimit``."""
+    gym = _gym()
+    import metaworld
+
+    task = canonical_metaworld_task(task)
+    env_cls = metaworld.ALL_V3_ENVIRONMENTS[f"{task}-v3"]
+    raw = env_cls()
+    raw._freeze_rand_vec = False
+    raw.seeded_rand_vec = True
+    raw._set_task_called = True
+    if raw._partially_observable:
+        raw._partially_observable = False
+        # The observation bounds (used to clip obs) are a cached property of observability.
+        raw.__dict__.pop("sawyer_observation_space", None)
+        raw.observation_space = raw.sawyer_observation_space
+    raw.max_path_length = EPISODE_LENGTH
+    env = _Reseedable(gym.wrappers.TimeLimit(raw, EPISODE_LENGTH), index=index)
+    env.reseed(seed)
+    return env
+
+
+class _Reseedable(_gym().Wrapper):
+    """Lets a vector env reseed every sub-env from one batch seed (``call("reseed", seed)``)."""
+
+    def __init__(self, env, index: int):
+        super().__init__(env)
+        self.index = int(index)
+
+    def reseed(self, seed: int) -> int:
+        s = sub_env_seed(seed, self.index)
+        self.env.unwrapped.seed(s)
+        return s
+
+
+@dataclasses.dataclass
+class BatchRollout:
+    """What ``MetaWorldBatch.rollout`` returns (one entry per sub-env episode)."""
+
+    returns: np.ndarray     # [n] float64, sum of dense rewards over the episode
+    lengths: np.ndarray     # [n] int
+    success: np.ndarray     # [n] float, max over the episode of info["success"]
+    observations: Optional[np.ndarray] = None   # [n, T+1, 39] when record=True
+    actions: Optional[np.ndarray] = None        # [n, T, 4]
+    rewards: Optional[np.ndarray] = None        # [n, T]
+    successes: Optional[np.ndarray] = None      # [n, T] per-step info["success"]
+
+
+class MetaWorldBatch:
+    """``n_envs`` MetaWorld episodes stepped together.
+
+    ``reset(seed)`` reseeds every sub-env from ``seed`` and returns obs [n, 39];
+    ``step(actions [n, 4])`` returns (obs, reward, terminated, truncated, success) arrays.
+    ``rollout(policy, seed)`` plays one full 500-step episode per sub-env.
+    """
+
+    def __init__(self, task: str, n_envs: int, seed: int = 0, vectorization: str = "sync"):
+        gym = _gym()
+        if n_envs < 1:
+            raise PrefMMTInputError(f"n_envs must be >= 1, got {n_envs}", field="n_envs")
+        if vectorization not in ("sync", "async"):
+            raise PrefMMTInputError(f"unknown vectorization {vectorization!r}", field="vectorization",
+                                    expected="'sync' or 'async'")
+        self.task = canonical_metaworld_task(task)
+        self.n_envs = int(n_envs)
+        self.seed = int(seed)
+        makers = [functools.partial(make_metaworld_env, self.task, self.seed, i) for i in range(self.n_envs)]
+        # We only step whole episodes and reset explicitly, so autoreset never fires.
+        mode = gym.vector.AutoresetMode.NEXT_STEP
+        if vectorization == "sync":
+            self.vec = gym.vector.SyncVectorEnv(makers, autoreset_mode=mode)
+        else:
+            # "spawn": forking a process that already runs JAX threads can deadlock.
+            self.vec = gym.vector.AsyncVectorEnv(makers, autoreset_mode=mode, context="spawn")
+        self.vectorization = vectorization
+        self.episode_length = EPISODE_LENGTH
+        self.observation_size = OBS_DIM
+        self.action_size = ACT_DIM
+
+    def reset(self, seed: Optional[int] = None) -> np.ndarray:
+        if seed is not None:
+            self.vec.call("reseed", int(seed))
+        obs, _ = self.vec.reset()
+        return np.asarray(obs)
+
+    def step(self, actions: np.ndarray):
+        actions = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
+        if actions.shape != (self.n_envs, ACT_DIM):
+            raise PrefMMTInputError(f"actions have shape {actions.shape}", field="actions",
+                                    expected=f"({self.n_envs}, {ACT_DIM})")
+        obs, reward, terminated, truncated, info = self.vec.step(actions)
+        success = np.asarray(info["success"], dtype=np.float64)
+        return np.asarray(obs), np.asarray(reward), np.asarray(terminated), np.asarray(truncated), success
+
+    def rollout(self, policy: Callable[[np.ndarray], np.ndarray], seed: int, record: bool = False,
+                progress: bool = False, max_steps: Optional[int] = None) -> BatchRollout:
+        """One episode per sub-env under ``policy(obs [n, 39]) -> actions [n, 4]``.
+
+        ``max_steps`` cuts episodes short (tests, smoke runs); the default is the full 500.
+        """
+        obs = self.reset(seed)
+        n = self.n_envs
+        T = self.episode_length if max_steps is None else min(int(max_steps), self.episode_length)
+        returns = np.zeros(n)
+        success = np.zeros(n)
+        lengths = np.zeros(n, dtype=np.int64)
+        alive = np.ones(n, dtype=bool)
+        rec = {"obs": [obs], "act": [], "rew": [], "suc": []} if record else None
+        steps = range(T)
+        if progress:
+            from tqdm import tqdm
+            steps = tqdm(steps, desc=f"{self.task} rollout", leave=False)
+        for _ in steps:
+            actions = np.asarray(policy(obs), dtype=np.float64).reshape(n, ACT_DIM)
+            obs, reward, terminated, truncated, step_success = self.step(actions)
+            returns += reward * alive
+            lengths += alive
+            success = np.maximum(success, step_success * alive)
+            if rec is not None:
+                rec["obs"].append(obs); rec["act"].append(actions)
+                rec["rew"].append(reward); rec["suc"].append(step_success)
+            alive &= ~(terminated | truncated)
+            if not alive.any():
+                break
+        out = BatchRollout(returns=returns, lengths=lengths, success=success)
+        if rec is not None:
+            out.observations = np.stack(rec["obs"], axis=1)
+            out.actions = np.stack(rec["act"], axis=1)
+            out.rewards = np.stack(rec["rew"], axis=1)
+            out.successes = np.stack(rec["suc"], axis=1)
+        return out
+
+    def close(self) -> None:
+        self.vec.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def scripted_policy(task: str) -> Callable[[np.ndarray], np.ndarray]:
+    """MetaWorld's scripted expert for ``task`` as a batched policy (obs [n, 39] -> actions [n, 4])."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    expert = ENV_POLICY_MAP[f"{canonical_metaworld_task(task)}-v3"]()
+
+    def policy(obs: np.ndarray) -> np.ndarray:
+        return np.stack([expert.get_action(o) for o in np.asarray(obs)])
+
+    return policy

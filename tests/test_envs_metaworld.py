@@ -1,0 +1,69 @@
+"""MetaWorld batch: goal-visible obs, random resets, success detection, determinism per seed."""
+import numpy as np
+import pytest
+
+pytest.importorskip("metaworld")
+pytest.importorskip("gymnasium")
+
+from prefmmt_jax.envs.metaworld import (GOAL_SLICE, MetaWorldBatch, canonical_metaworld_task,  # noqa: E402
+                                        scripted_policy, sub_env_seed)
+from prefmmt_jax.errors import PrefMMTInputError  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def button_batch():
+    batch = MetaWorldBatch("button-press", n_envs=2, seed=0)
+    yield batch
+    batch.close()
+
+
+def test_obs_has_visible_random_goal(button_batch):
+    obs = button_batch.reset(seed=0)
+    assert obs.shape == (2, 39) and obs.dtype == np.float64
+    goals = obs[:, GOAL_SLICE]
+    assert np.all(np.abs(goals).sum(axis=1) > 0.1)               # goal not zeroed
+    assert not np.allclose(goals[0], goals[1])                   # sub-envs draw their own goal
+    # Every reset draws a new object / goal (_freeze_rand_vec = False).
+    assert not np.allclose(button_batch.reset()[:, GOAL_SLICE], goals)
+    # Frame stacking: at reset the previous-step copy equals the current 18 values.
+    np.testing.assert_array_equal(obs[:, 18:36], obs[:, :18])
+
+
+def test_determinism_per_seed(button_batch):
+    actions = np.random.default_rng(0).uniform(-1, 1, (10, 2, 4))
+
+    def run(seed):
+        out = [button_batch.reset(seed=seed)]
+        for a in actions:
+            out.append(button_batch.step(a)[0])
+        return np.stack(out)
+
+    a, b, c = run(7), run(7), run(8)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a[0], c[0])
+    assert sub_env_seed(7, 0) != sub_env_seed(7, 1) and sub_env_seed(7, 0) == sub_env_seed(7, 0)
+
+
+def test_scripted_policy_succeeds_and_success_is_episode_max(button_batch):
+    # The scripted expert presses the button within ~60 steps (measured 55-57).
+    out = button_batch.rollout(scripted_policy("button-press"), seed=3, record=True, max_steps=120)
+    np.testing.assert_array_equal(out.success, [1.0, 1.0])
+    np.testing.assert_array_equal(out.success, out.successes.max(axis=1))
+    assert out.observations.shape == (2, 121, 39) and out.actions.shape == (2, 120, 4)
+    np.testing.assert_allclose(out.returns, out.rewards.sum(axis=1))
+    np.testing.assert_array_equal(out.lengths, [120, 120])
+    assert out.successes[:, 0].max() == 0.0                      # not pressed at the start
+    # Doing nothing never succeeds: success is detected, not constant.
+    idle = button_batch.rollout(lambda obs: np.zeros((2, 4)), seed=3, max_steps=30)
+    np.testing.assert_array_equal(idle.success, [0.0, 0.0])
+
+
+def test_names_and_bad_input(button_batch):
+    assert canonical_metaworld_task("metaworld_sweep-into-v2") == "sweep-into"
+    assert canonical_metaworld_task("window-close-v3") == "window-close"
+    with pytest.raises(PrefMMTInputError, match="unknown MetaWorld task 'reach-v3'"):
+        canonical_metaworld_task("reach-v3")
+    button_batch.reset(seed=0)
+    with pytest.raises(PrefMMTInputError, match=r"field 'actions'.*\(2, 4\)"):
+        button_batch.step(np.zeros((3, 4)))
+    assert button_batch.episode_length == 500

@@ -1,0 +1,104 @@
+"""evaluate(): vmapped MJX rollouts (no retrace on new params), MetaWorld batch, normalised scores."""
+import json
+
+import numpy as np
+import pytest
+
+from prefmmt_jax.envs import reference_scores as rs
+from prefmmt_jax.errors import PrefMMTInputError
+
+
+def test_d4rl_normalized_score_by_hand():
+    # hopper: random -20.272305, expert 3234.3 (d4rl/infos.py).
+    half = -20.272305 + 0.5 * (3234.3 + 20.272305)
+    assert rs.normalized_score("hopper-medium-replay-v2", half) == pytest.approx(50.0, abs=1e-9)
+    assert rs.normalized_score("walker2d-medium-expert-v2", 4592.3) == pytest.approx(100.0)
+    assert rs.normalized_score("walker2d", 1.629008) == pytest.approx(0.0, abs=1e-9)
+    # 1000 on hopper: 100 * (1000 + 20.272305) / 3254.572305 = 31.3488...
+    assert rs.normalized_score("hopper", 1000.0) == pytest.approx(100 * 1020.272305 / 3254.572305)
+    np.testing.assert_allclose(rs.normalized_score("antmaze-large-play-v2", np.array([0.0, 1.0, 1.0])),
+                               [0.0, 100.0, 100.0])
+    with pytest.raises(PrefMMTInputError, match="success rate"):
+        rs.normalized_score("sweep-into", 1.0)
+    with pytest.raises(PrefMMTInputError, match="field 'source'"):
+        rs.normalized_score("hopper", 1.0, source="mine")
+
+
+def test_our_references_round_trip_and_bad_file(tmp_path):
+    path = tmp_path / "reference_scores.json"
+    with pytest.raises(PrefMMTInputError, match="no measured references for 'hopper'"):
+        rs.normalized_score("hopper", 1.0, source="ours", path=path)
+    rs.write_our_references({"hopper-medium-v2": {"random": 10.0, "expert": 110.0, "n_episodes": 5}}, path)
+    rs.write_our_references({"walker2d": {"random": 0.0, "expert": 50.0}}, path)      # merges
+    assert set(json.loads(path.read_text())) == {"hopper", "walker2d"}
+    assert rs.normalized_score("hopper", 60.0, source="ours", path=path) == pytest.approx(50.0)
+    assert rs.normalized_score("walker2d", 50.0, source="ours", path=path) == pytest.approx(100.0)
+    assert rs.normalized_score("antmaze-medium", 1.0, source="ours", path=path) == pytest.approx(100.0)
+    path.write_text(json.dumps({"hopper": {"random": 5.0}}))
+    with pytest.raises(PrefMMTInputError, match=r"reference_scores.json.*field 'hopper.expert'"):
+        rs.load_our_references(path)
+
+
+jax = pytest.importorskip("jax")
+import jax.numpy as jnp  # noqa: E402
+
+
+def linear_policy(params, obs):
+    return jnp.tanh(obs @ params["w"] + params["b"])
+
+
+@pytest.fixture(scope="module")
+def short_hopper():
+    pytest.importorskip("mujoco.mjx")
+    from prefmmt_jax.envs import EpisodeLimit
+    from prefmmt_jax.envs.locomotion import make_locomotion
+
+    return EpisodeLimit(make_locomotion("hopper"), 40)
+
+
+@pytest.mark.slow
+def test_mjx_evaluate_finite_no_retrace_and_score(short_hopper):
+    from prefmmt_jax.envs import evaluation
+
+    key = jax.random.PRNGKey(0)
+    zeros = {"w": jnp.zeros((11, 3)), "b": jnp.zeros(3)}
+    before = sum(evaluation.TRACE_COUNTS.values())
+    r0 = evaluation.evaluate(linear_policy, "hopper", 3, key, zeros, env=short_hopper)
+    assert sum(evaluation.TRACE_COUNTS.values()) == before + 1
+    assert r0.returns.shape == (3,) and np.all(np.isfinite(r0.returns))
+    assert r0.success is None and np.all((r0.lengths >= 1) & (r0.lengths <= 40))
+    # Standing still: healthy for all 40 steps, reward ~= 1 per step.
+    np.testing.assert_array_equal(r0.lengths, [40, 40, 40])
+    np.testing.assert_allclose(r0.returns, 40.0, atol=2.0)
+    expected = 100 * (np.mean(r0.returns) + 20.272305) / (3234.3 + 20.272305)
+    assert r0.normalized_score == pytest.approx(expected, rel=1e-9)
+
+    # New params with the same shapes: same compiled program, different returns.
+    push = {"w": jnp.zeros((11, 3)), "b": jnp.array([1.0, -1.0, 1.0])}
+    r1 = evaluation.evaluate(linear_policy, "hopper", 3, key, push, env=short_hopper)
+    assert sum(evaluation.TRACE_COUNTS.values()) == before + 1
+    assert not np.allclose(r1.returns, r0.returns)
+    # A full-torque policy falls: episodes stop accumulating at termination (lengths < limit).
+    assert np.all(r1.lengths < 40) and np.all(np.isfinite(r1.returns))
+    # Same key, same params -> same numbers.
+    r0b = evaluation.evaluate(linear_policy, "hopper", 3, key, zeros, env=short_hopper)
+    np.testing.assert_array_equal(r0b.returns, r0.returns)
+    assert sum(evaluation.TRACE_COUNTS.values()) == before + 1
+    assert r0.to_dict()["n_episodes"] == 3
+
+
+def test_metaworld_evaluate_success_rate():
+    pytest.importorskip("metaworld")
+    from prefmmt_jax.envs import evaluation
+
+    def zero_policy(params, obs):
+        return jnp.zeros((obs.shape[0], 4)) * params
+
+    res = evaluation.evaluate(zero_policy, "metaworld_button-press-v2", 2, jax.random.PRNGKey(0), 1.0,
+                              max_steps=15)
+    assert res.returns.shape == (2,) and np.all(np.isfinite(res.returns))
+    np.testing.assert_array_equal(res.lengths, [15, 15])
+    np.testing.assert_array_equal(res.success, [0.0, 0.0])          # a still arm presses nothing
+    assert res.normalized_score == 0.0 and res.success_rate == 0.0
+    with pytest.raises(PrefMMTInputError, match="field 'n_episodes'"):
+        evaluation.evaluate(zero_policy, "button-press", 0, jax.random.PRNGKey(0), 1.0)
