@@ -36,9 +36,15 @@ from prefmmt_jax.errors import PrefMMTInputError
 
 def gymnasium_asset(name: str) -> str:
     """Path of an MJCF shipped with gymnasium (``gymnasium/envs/mujoco/assets/<name>``)."""
-    import gymnasium.envs.mujoco as gym_mujoco
+    import importlib.util
 
-    path = os.path.join(os.path.dirname(gym_mujoco.__file__), "assets", name)
+    # Locate the file without importing gymnasium.envs.mujoco: that imports its renderer (glfw),
+    # which headless GPU images lack.
+    spec = importlib.util.find_spec("gymnasium")
+    if spec is None or not spec.submodule_search_locations:
+        raise PrefMMTInputError("gymnasium is not installed", field="xml_file", expected="gymnasium[mujoco] >= 1.0")
+    root = list(spec.submodule_search_locations)[0]
+    path = os.path.join(root, "envs", "mujoco", "assets", name)
     if not os.path.exists(path):
         raise PrefMMTInputError("gymnasium does not ship this model", file=path,
                                 expected="gymnasium[mujoco] >= 1.0")

@@ -1,0 +1,148 @@
+"""Reward-model training speed: fused `lax.scan`/`fori_loop` epochs vs a per-step jitted Python loop.
+
+For each model (PrefMMT, PT by default, paper presets: d 256, T 100) and each batch (256 pairs = PT
+README's batch; 100 pairs = "100 queries", one step per epoch) this times, in the same run:
+- fused: `train_epochs(state, pairs, E)` -- all E epochs (shuffle + minibatches + AdamW) in one call;
+- baseline: PT's loop -- host-side permutation, numpy slicing, one jitted `train_step` per minibatch.
+It prints ms/step, steps/s, the fused/baseline ratio, compile times and the projected wall time of
+10k PrefMMT steps with 100 queries (the paper's setting: 10 000 epochs x 1 step; target <= 30 s on
+an H100). `--bf16` computes in bfloat16 (float32 params). `--quick`: tiny models on CPU.
+
+    python experiments/bench_reward_training.py            # GPU, published sizes
+    python experiments/bench_reward_training.py --quick    # CPU smoke run
+
+The last line printed is one JSON object with every number.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from prefmmt_jax.models import get_config
+from prefmmt_jax.training import trainer
+from prefmmt_jax.training.config import default_hparams, default_train_config
+
+
+def synthetic_pairs(n: int, steps: int, obs_dim: int, act_dim: int, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    ts = np.tile(np.arange(1, steps + 1, dtype=np.int32), (n, 1))
+    return {"observations": rng.normal(size=(n, steps, obs_dim)).astype(np.float32),
+            "actions": rng.uniform(-1, 1, size=(n, steps, act_dim)).astype(np.float32),
+            "observations_2": rng.normal(size=(n, steps, obs_dim)).astype(np.float32),
+            "actions_2": rng.uniform(-1, 1, size=(n, steps, act_dim)).astype(np.float32),
+            "timestep_1": ts, "timestep_2": ts.copy(),
+            "labels": np.eye(2, dtype=np.float32)[rng.integers(0, 2, n)]}
+
+
+def _block(tree):
+    return jax.block_until_ready(tree)
+
+
+def bench_one(name: str, n_pairs: int, args) -> dict:
+    preset = "tiny" if args.quick else "paper"
+    overrides = {"dtype": "bfloat16"} if args.bf16 else {}
+    model_cfg = get_config(name, preset, **overrides)
+    host_pairs = synthetic_pairs(n_pairs, args.query_len, args.obs_dim, args.act_dim)
+    pairs = trainer.prepare_pairs(host_pairs)
+    train_cfg = default_train_config(name, batch_size=args.batch_size, n_epochs=10000, query_len=args.query_len,
+                                     num_query=n_pairs)
+    per_epoch = train_cfg.steps_per_epoch
+    state = trainer.init_state_jit(model_cfg, train_cfg, default_hparams(name), args.obs_dim, args.act_dim,
+                                   trainer.as_raw_key(0))
+    _block(state.params)
+
+    # fused: compile once (1 epoch), then time E epochs in one call
+    start = time.perf_counter()
+    state, _ = _block(trainer.train_epochs(state, pairs, jnp.int32(1)))
+    fused_compile = time.perf_counter() - start
+    epochs = max(1, args.steps // per_epoch)
+    start = time.perf_counter()
+    state, metrics = _block(trainer.train_epochs(state, pairs, jnp.int32(epochs)))
+    fused_seconds = time.perf_counter() - start
+    fused_steps = epochs * per_epoch
+
+    # baseline: PT's loop, one jitted update per minibatch, batches sliced on the host
+    batch_size = train_cfg.effective_batch_size
+    rng = np.random.default_rng(0)
+    keys = trainer.PAIR_KEYS
+
+    def host_batch(index):
+        return {k: host_pairs[k][index] for k in keys}
+
+    start = time.perf_counter()
+    state, _ = _block(trainer.train_step(state, host_batch(np.arange(batch_size))))
+    step_compile = time.perf_counter() - start
+    base_steps = max(per_epoch, min(fused_steps, args.baseline_steps))
+    done = 0
+    start = time.perf_counter()
+    while done < base_steps:
+        order = rng.permutation(n_pairs)
+        for i in range(per_epoch):
+            index = order[i * batch_size:(i + 1) * batch_size]
+            if len(index) < batch_size:  # keep one compiled shape (PT would recompile here)
+                index = np.concatenate([index, order[:batch_size - len(index)]])
+            state, step_metrics = trainer.train_step(state, host_batch(index))
+            done += 1
+    _block(step_metrics)
+    base_seconds = time.perf_counter() - start
+
+    fused_rate = fused_steps / fused_seconds
+    base_rate = done / base_seconds
+    return {"model": name, "preset": preset, "dtype": model_cfg.dtype, "pairs": n_pairs, "batch": batch_size,
+            "T": args.query_len, "steps_per_epoch": per_epoch,
+            "fused_steps": fused_steps, "fused_ms_per_step": 1e3 / fused_rate, "fused_steps_per_s": fused_rate,
+            "baseline_steps": done, "baseline_ms_per_step": 1e3 / base_rate, "baseline_steps_per_s": base_rate,
+            "ratio_fused_over_baseline": fused_rate / base_rate,
+            "fused_compile_s": fused_compile, "step_compile_s": step_compile,
+            "final_train_loss": float(metrics["loss"])}
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="tiny models, T=10, few steps (CPU smoke run)")
+    parser.add_argument("--models", default="PrefMMT,PT")
+    parser.add_argument("--pairs", default="256,100", help="number of training pairs (256: PT batch; 100 queries)")
+    parser.add_argument("--batch_size", type=int, default=256)
+    parser.add_argument("--query_len", type=int, default=100)
+    parser.add_argument("--obs_dim", type=int, default=17)
+    parser.add_argument("--act_dim", type=int, default=6)
+    parser.add_argument("--steps", type=int, default=300, help="timed fused steps")
+    parser.add_argument("--baseline_steps", type=int, default=100, help="timed per-step-loop steps")
+    parser.add_argument("--bf16", action="store_true", help="compute in bfloat16 (float32 params)")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.query_len, args.steps, args.baseline_steps = 10, 20, 10
+        args.pairs = "16" if args.pairs == "256,100" else args.pairs
+        args.batch_size = 16 if args.batch_size == 256 else args.batch_size
+
+    device = jax.devices()[0]
+    print(f"device: {device.platform} {device.device_kind}; jax {jax.__version__}", flush=True)
+    rows = []
+    for name in args.models.split(","):
+        for n_pairs in (int(p) for p in args.pairs.split(",")):
+            row = bench_one(name, n_pairs, args)
+            rows.append(row)
+            print(f"{name:8s} {row['dtype']:8s} pairs {n_pairs:4d} (batch {row['batch']}, T {row['T']}): "
+                  f"fused {row['fused_ms_per_step']:8.2f} ms/step ({row['fused_steps_per_s']:7.1f} steps/s) | "
+                  f"per-step loop {row['baseline_ms_per_step']:8.2f} ms/step | ratio {row['ratio_fused_over_baseline']:.2f}x"
+                  f" | compile {row['fused_compile_s']:.1f}s / {row['step_compile_s']:.1f}s", flush=True)
+    result = {"bench": "reward_training", "device": f"{device.platform}:{device.device_kind}",
+              "jax": jax.__version__, "quick": args.quick, "bf16": args.bf16, "rows": rows}
+    target = [r for r in rows if r["model"] == "PrefMMT" and r["pairs"] == min(int(p) for p in args.pairs.split(","))]
+    if target:
+        projected = 10000 / target[0]["fused_steps_per_s"]
+        result["projected_10k_prefmmt_steps_s"] = projected
+        result["target_10k_steps_s"] = 30.0
+        print(f"projected 10k PrefMMT steps with {target[0]['pairs']} queries: {projected:.1f} s "
+              f"(target <= 30 s on H100, excluding {target[0]['fused_compile_s']:.1f} s compile)", flush=True)
+    print(json.dumps(result))
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,271 @@
+"""Orbax checkpoints of reward training: arrays via orbax, configs as JSON beside them, no pickle.
+
+Layout of one checkpoint directory (written atomically: built under a hidden temporary name in the
+same folder, then renamed):
+
+    <dir>/arrays/      orbax PyTree checkpoint of a flat dict {"leaf_00000": array, ...}
+    <dir>/meta.json    format, model/train configs, hparams, obs/act dims, leaf paths, history, ...
+
+The arrays are stored as a flat, ordered dict of numpy arrays (the train state's leaves, then the
+best params' leaves) and restored into a template rebuilt from the JSON configs with
+`jax.eval_shape(init_state)`. Nothing but numpy arrays passes through orbax, which keeps the format
+identical across orbax 0.12.4 - 0.12.8 and across CPU / GPU (no sharding metadata is needed).
+
+- `save_checkpoint(ckpt_dir, state, ...)` -> `<ckpt_dir>/epoch_<8 digits>` (keeps the newest `keep`);
+- `latest_checkpoint(ckpt_dir)` -> newest complete checkpoint or None;
+- `load_checkpoint(path)` -> `RestoredCheckpoint` (state, best params, history, ...);
+- `save_reward_model(path, model_cfg, params, obs_dim, act_dim)` / `read_reward_model_arrays(path)`:
+  params only, what `RewardModel` loads.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import re
+import shutil
+import tempfile
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.training import model_api
+from prefmmt_jax.training.config import RewardHparams, RewardTrainConfig
+
+TRAIN_FORMAT = "prefmmt_jax.reward_train_checkpoint/1"
+MODEL_FORMAT = "prefmmt_jax.reward_model/1"
+META_FILE = "meta.json"
+ARRAYS_DIR = "arrays"
+_EPOCH_DIR = re.compile(r"^epoch_(\d{8})$")
+
+
+# ---------------------------------------------------------------------------------------------
+# low-level: atomic directory with orbax arrays + JSON
+
+
+def _json_safe(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (np.floating,)):
+        return _json_safe(float(value))
+    return value
+
+
+def _write_dir_atomically(path: str, leaves: list, meta: dict) -> str:
+    path = os.path.abspath(os.fspath(path))
+    parent = os.path.dirname(path)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(dir=parent, prefix="." + os.path.basename(path) + ".tmp-")
+    try:
+        arrays = {f"leaf_{i:05d}": np.asarray(jax.device_get(leaf)) for i, leaf in enumerate(leaves)}
+        ocp.PyTreeCheckpointer().save(os.path.join(tmp, ARRAYS_DIR), args=ocp.args.PyTreeSave(arrays))
+        with open(os.path.join(tmp, META_FILE), "w") as handle:
+            json.dump(_json_safe(meta), handle, indent=1, sort_keys=True)
+            handle.flush()
+            os.fsync(handle.fileno())
+        if os.path.exists(path):  # replace an older directory of the same name (e.g. "best")
+            trash = tempfile.mkdtemp(dir=parent, prefix="." + os.path.basename(path) + ".old-")
+            os.replace(path, os.path.join(trash, "x"))
+            os.replace(tmp, path)
+            shutil.rmtree(trash, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+def _read_meta(path: str, expected_format: str | tuple) -> dict:
+    meta_path = os.path.join(path, META_FILE)
+    if not os.path.isfile(meta_path):
+        raise PrefMMTInputError("not a prefmmt_jax checkpoint (no meta.json)", file=path, field=META_FILE,
+                                expected="a directory written by save_checkpoint / save_reward_model")
+    with open(meta_path) as handle:
+        meta = json.load(handle)
+    formats = (expected_format,) if isinstance(expected_format, str) else expected_format
+    if meta.get("format") not in formats:
+        raise PrefMMTInputError(f"unknown checkpoint format {meta.get('format')!r}", file=meta_path,
+                                field="format", expected=" or ".join(formats))
+    return meta
+
+
+def _read_leaves(path: str, count: int) -> list[np.ndarray]:
+    arrays_path = os.path.join(path, ARRAYS_DIR)
+    names = [f"leaf_{i:05d}" for i in range(count)]
+    restore_args = {name: ocp.RestoreArgs(restore_type=np.ndarray) for name in names}
+    try:
+        arrays = ocp.PyTreeCheckpointer().restore(arrays_path, args=ocp.args.PyTreeRestore(restore_args=restore_args))
+    except Exception as exc:  # orbax raises many types; name the file
+        raise PrefMMTInputError(f"could not read the arrays: {exc}", file=arrays_path, field=ARRAYS_DIR,
+                                expected=f"an orbax checkpoint with {count} leaves") from exc
+    missing = [n for n in names if n not in arrays]
+    if missing or len(arrays) != count:
+        raise PrefMMTInputError(f"{len(arrays)} arrays stored, {count} expected", file=arrays_path,
+                                field=missing[0] if missing else ARRAYS_DIR, expected=f"{count} leaves")
+    return [arrays[n] for n in names]
+
+
+def _fill_template(template, leaves: list[np.ndarray], file: str, paths: list[str]):
+    flat, treedef = jax.tree_util.tree_flatten(template)
+    if len(flat) != len(leaves):
+        raise PrefMMTInputError(f"{len(leaves)} arrays, model needs {len(flat)}", file=file,
+                                field=ARRAYS_DIR, expected=f"{len(flat)} arrays")
+    out = []
+    for spec, leaf, name in zip(flat, leaves, paths):
+        if tuple(leaf.shape) != tuple(spec.shape) or np.dtype(leaf.dtype) != np.dtype(spec.dtype):
+            raise PrefMMTInputError(f"array {name} has shape {leaf.shape} {leaf.dtype}", file=file, field=name,
+                                    expected=f"shape {tuple(spec.shape)} {np.dtype(spec.dtype)}")
+        out.append(jnp.asarray(leaf))
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def _leaf_paths(tree) -> list[str]:
+    return [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(tree)[0]]
+
+
+# ---------------------------------------------------------------------------------------------
+# training checkpoints (resume)
+
+
+@dataclasses.dataclass
+class RestoredCheckpoint:
+    state: Any
+    best_params: Any
+    history: list
+    best_loss: float
+    best_epoch: int
+    extra: dict
+    meta: dict
+    path: str
+
+
+def _state_template(model_cfg, train_cfg, hparams, obs_dim, act_dim):
+    from prefmmt_jax.training.trainer import init_state
+    return jax.eval_shape(lambda: init_state(model_cfg, train_cfg, hparams, obs_dim, act_dim, 0))
+
+
+def save_checkpoint(ckpt_dir: str, state, *, best_params=None, history=(), best_loss: float = math.inf,
+                    best_epoch: int = 0, extra: dict | None = None, keep: int = 2) -> str:
+    """Write `<ckpt_dir>/epoch_<epoch>` with the full train state and the best params; keep the newest `keep`."""
+    if best_params is None:
+        best_params = state.params
+    state_leaves = jax.tree_util.tree_leaves(state)
+    best_leaves = jax.tree_util.tree_leaves(best_params)
+    epoch = int(state.epoch)
+    meta = {
+        "format": TRAIN_FORMAT,
+        "model_config": model_api.model_config_to_dict(state.model_cfg),
+        "train_config": state.train_cfg.to_dict(),
+        "hparams": RewardHparams(*jax.device_get((state.hparams.lr, state.hparams.weight_decay,
+                                                  state.hparams.warmup_fraction,
+                                                  state.hparams.peak_factor))).to_dict(),
+        "obs_dim": state.obs_dim, "act_dim": state.act_dim,
+        "epoch": epoch, "step": int(state.step),
+        "n_state_leaves": len(state_leaves), "n_best_leaves": len(best_leaves),
+        "state_paths": _leaf_paths(state), "param_paths": _leaf_paths(best_params),
+        "history": list(history), "best_loss": float(best_loss), "best_epoch": int(best_epoch),
+        "extra": dict(extra or {}),
+    }
+    path = _write_dir_atomically(os.path.join(ckpt_dir, f"epoch_{epoch:08d}"), state_leaves + best_leaves, meta)
+    for old in _epoch_dirs(ckpt_dir)[:-keep] if keep else []:
+        shutil.rmtree(os.path.join(ckpt_dir, old), ignore_errors=True)
+    return path
+
+
+def _epoch_dirs(ckpt_dir: str) -> list[str]:
+    if not ckpt_dir or not os.path.isdir(ckpt_dir):
+        return []
+    names = [n for n in os.listdir(ckpt_dir) if _EPOCH_DIR.match(n)
+             and os.path.isfile(os.path.join(ckpt_dir, n, META_FILE))]
+    return sorted(names)
+
+
+def latest_checkpoint(ckpt_dir: str | None) -> str | None:
+    """The newest complete `epoch_*` checkpoint in `ckpt_dir`, or None."""
+    names = _epoch_dirs(ckpt_dir) if ckpt_dir else []
+    return os.path.join(ckpt_dir, names[-1]) if names else None
+
+
+def load_checkpoint(path: str, *, expect: tuple | None = None) -> RestoredCheckpoint:
+    """Restore a training checkpoint. `expect=(model_cfg, train_cfg, obs_dim, act_dim)` checks that the
+    run being resumed is the same run (a different config would silently change the results)."""
+    meta = _read_meta(path, TRAIN_FORMAT)
+    meta_file = os.path.join(path, META_FILE)
+    model_cfg = model_api.model_config_from_dict(meta["model_config"])
+    train_cfg = RewardTrainConfig.from_dict(meta["train_config"])
+    hparams = RewardHparams.from_dict(meta["hparams"])
+    obs_dim, act_dim = int(meta["obs_dim"]), int(meta["act_dim"])
+    if expect is not None:
+        exp_model, exp_train, exp_obs, exp_act = expect
+        for field, saved, wanted in (("model_config", meta["model_config"], model_api.model_config_to_dict(exp_model)),
+                                     ("train_config", meta["train_config"], exp_train.to_dict()),
+                                     ("obs_dim", obs_dim, exp_obs), ("act_dim", act_dim, exp_act)):
+            if json.loads(json.dumps(_json_safe(saved))) != json.loads(json.dumps(_json_safe(wanted))):
+                raise PrefMMTInputError("the checkpoint to resume belongs to a different run", file=meta_file,
+                                        field=field, expected=f"{wanted} (found {saved})")
+    template = _state_template(model_cfg, train_cfg, hparams, obs_dim, act_dim)
+    n_state, n_best = int(meta["n_state_leaves"]), int(meta["n_best_leaves"])
+    leaves = _read_leaves(path, n_state + n_best)
+    paths = list(meta.get("state_paths", [])) + list(meta.get("param_paths", []))
+    state = _fill_template(template, leaves[:n_state], meta_file, paths[:n_state])
+    best_params = _fill_template(template.params, leaves[n_state:], meta_file, paths[n_state:])
+    best_loss = meta.get("best_loss")
+    return RestoredCheckpoint(state=state, best_params=best_params, history=list(meta.get("history", [])),
+                              best_loss=math.inf if best_loss is None else float(best_loss),
+                              best_epoch=int(meta.get("best_epoch", 0)), extra=dict(meta.get("extra", {})),
+                              meta=meta, path=path)
+
+
+# ---------------------------------------------------------------------------------------------
+# reward-model checkpoints (params only)
+
+
+def save_reward_model(path: str, model_cfg, params, obs_dim: int, act_dim: int, *,
+                      query_len: int = 25, info: dict | None = None) -> str:
+    """Write params + model config (what `load_reward_model` needs), atomically."""
+    meta = {"format": MODEL_FORMAT, "model_config": model_api.model_config_to_dict(model_cfg),
+            "obs_dim": int(obs_dim), "act_dim": int(act_dim), "query_len": int(query_len),
+            "n_param_leaves": len(jax.tree_util.tree_leaves(params)), "param_paths": _leaf_paths(params),
+            "info": dict(info or {})}
+    return _write_dir_atomically(path, jax.tree_util.tree_leaves(params), meta)
+
+
+def read_reward_model(path: str):
+    """(model_cfg, params, obs_dim, act_dim, meta) from a reward-model dir or a training checkpoint
+    (whose *best* params are used)."""
+    meta = _read_meta(path, (MODEL_FORMAT, TRAIN_FORMAT))
+    meta_file = os.path.join(path, META_FILE)
+    model_cfg = model_api.model_config_from_dict(meta["model_config"])
+    obs_dim, act_dim = int(meta["obs_dim"]), int(meta["act_dim"])
+    steps = int(meta.get("query_len") or meta.get("train_config", {}).get("query_len") or 25)
+    template = _params_template(model_cfg, obs_dim, act_dim, steps)
+    if meta["format"] == MODEL_FORMAT:
+        n = int(meta["n_param_leaves"])
+        params = _fill_template(template, _read_leaves(path, n), meta_file, meta["param_paths"])
+    else:
+        n_state, n_best = int(meta["n_state_leaves"]), int(meta["n_best_leaves"])
+        leaves = _read_leaves(path, n_state + n_best)[n_state:]
+        params = _fill_template(template, leaves, meta_file, meta["param_paths"])
+    return model_cfg, params, obs_dim, act_dim, meta
+
+
+def _params_template(model_cfg, obs_dim: int, act_dim: int, steps: int):
+    module = model_api.build_module(model_cfg, obs_dim, act_dim)
+
+    def init():
+        return module.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)},
+                           jnp.zeros((1, steps, obs_dim)), jnp.zeros((1, steps, act_dim)),
+                           jnp.ones((1, steps), jnp.int32), jnp.ones((1, steps)), train=False)["params"]
+    return jax.eval_shape(init)

@@ -1,0 +1,464 @@
+"""Jitted Bradley-Terry reward training: explicit state, `lax.scan` over minibatches, `vmap` over seeds.
+
+- `init_state(model_cfg, train_cfg, hparams, obs_dim, act_dim, key)` -> `RewardTrainState`.
+- `train_epoch(state, pairs)`: one jitted epoch. The state's key is split into a permutation key and
+  a dropout key; the pairs are reshuffled and `lax.scan` runs ceil(N/B) minibatches. The last,
+  partial minibatch is *padded* with re-used indices of weight 0, so its loss is the mean over its
+  real pairs exactly as PT's `perm[i*B : min((i+1)*B, N)]` slice (static shapes, nothing dropped).
+- `train_epochs(state, pairs, num_epochs)`: many epochs in one call (`fori_loop` with a traced trip
+  count, so every chunk length reuses one compilation). `fit` uses it between evaluations.
+- Both segments of a pair see the SAME dropout key (PT): the two segments are stacked on a leading
+  axis and the model is `vmap`-ed over it with an unbatched key, so the dropout masks coincide.
+- `evaluate(state, pairs)`: deterministic (train=False) loss / accuracy over all pairs.
+- `fit(...)`: epochs with a progress bar, held-out evaluation every `eval_every` epochs, best-on-held-
+  out params kept (lowest held-out loss, PT's rule; train loss when there is no held-out set),
+  optional resume checkpoints.
+- `fit_many_seeds(...)`: the same with `init_state`, `train_epochs` and `evaluate` vmapped over seeds
+  (and over stacked hparams).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable, Sequence
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.training import model_api
+from prefmmt_jax.training.config import RewardHparams, RewardTrainConfig, lr_multiplier
+from prefmmt_jax.training.losses import bt_accuracy, bt_pair_losses, segment_score
+
+PAIR_KEYS = ("observations", "actions", "observations_2", "actions_2", "timestep_1", "timestep_2", "labels")
+
+# Incremented each time the epoch body is traced (tests use it to prove one compilation).
+TRACE_COUNTS = {"train_epoch": 0, "train_epochs": 0, "evaluate": 0}
+
+
+@flax.struct.dataclass
+class RewardTrainState:
+    params: Any
+    opt_state: Any
+    key: jax.Array          # raw uint32[2] PRNG key, split every epoch
+    step: jax.Array         # optimizer updates done (drives the lr schedule)
+    epoch: jax.Array        # epochs done
+    hparams: RewardHparams  # traced lr / weight decay / schedule shape
+    model_cfg: Any = flax.struct.field(pytree_node=False)
+    train_cfg: RewardTrainConfig = flax.struct.field(pytree_node=False)
+    obs_dim: int = flax.struct.field(pytree_node=False)
+    act_dim: int = flax.struct.field(pytree_node=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# pieces
+
+
+def as_raw_key(key) -> jax.Array:
+    """Accept an int seed, a raw uint32[2] key or a typed key; return a raw key."""
+    if isinstance(key, (int, np.integer)):
+        return jax.random.PRNGKey(int(key))
+    if jnp.issubdtype(getattr(key, "dtype", np.uint32), jax.dtypes.prng_key):
+        return jax.random.key_data(key)
+    return jnp.asarray(key, jnp.uint32)
+
+
+def make_optimizer(train_cfg: RewardTrainConfig) -> optax.GradientTransformation:
+    """AdamW / Adam with the learning rate (and weight decay) injected as traced state."""
+    if train_cfg.optimizer == "adamw":
+        return optax.inject_hyperparams(optax.adamw)(learning_rate=jnp.float32(0.0),
+                                                     weight_decay=jnp.float32(0.0))
+    return optax.inject_hyperparams(optax.adam)(learning_rate=jnp.float32(0.0))
+
+
+def _set_hyperparams(opt_state, train_cfg: RewardTrainConfig, hparams: RewardHparams, step):
+    hyper = dict(opt_state.hyperparams)
+    hyper["learning_rate"] = (jnp.asarray(hparams.lr, jnp.float32)
+                              * lr_multiplier(step, train_cfg, hparams)).astype(jnp.float32)
+    if "weight_decay" in hyper:
+        hyper["weight_decay"] = jnp.asarray(hparams.weight_decay, jnp.float32)
+    return opt_state._replace(hyperparams=hyper)
+
+
+def learning_rate(state: RewardTrainState, step=None) -> jax.Array:
+    """The learning rate the next update (or update `step`) uses."""
+    step = state.step if step is None else step
+    return jnp.asarray(state.hparams.lr, jnp.float32) * lr_multiplier(step, state.train_cfg, state.hparams)
+
+
+def init_state(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHparams, obs_dim: int,
+               act_dim: int, key) -> RewardTrainState:
+    """Initialise params (dummy [1, query_len] segment) and optimizer state. vmap-able over key/hparams."""
+    key = as_raw_key(key)
+    init_key, dropout_key, state_key = jax.random.split(key, 3)
+    module = model_api.build_module(model_cfg, obs_dim, act_dim)
+    steps = train_cfg.query_len
+    variables = module.init(
+        {"params": init_key, "dropout": dropout_key},
+        jnp.zeros((1, steps, obs_dim), jnp.float32), jnp.zeros((1, steps, act_dim), jnp.float32),
+        jnp.arange(1, steps + 1, dtype=jnp.int32)[None], jnp.ones((1, steps), jnp.float32), train=False)
+    extra = set(variables) - {"params"}
+    if extra:
+        raise PrefMMTInputError(f"reward models must keep only 'params'; got collections {sorted(extra)}",
+                                field="model", expected="variables == {'params': ...}")
+    params = variables["params"]
+    hparams = hparams.as_arrays()
+    opt_state = _set_hyperparams(make_optimizer(train_cfg).init(params), train_cfg, hparams, 0)
+    return RewardTrainState(params=params, opt_state=opt_state, key=state_key,
+                            step=jnp.zeros((), jnp.int32), epoch=jnp.zeros((), jnp.int32),
+                            hparams=hparams, model_cfg=model_cfg, train_cfg=train_cfg,
+                            obs_dim=int(obs_dim), act_dim=int(act_dim))
+
+
+def prepare_pairs(batch: dict, *, source: str = "pairs") -> dict:
+    """Keep PT's pair keys, cast them (float32 / int32) and check that the shapes agree."""
+    missing = [k for k in PAIR_KEYS if k not in batch]
+    if missing:
+        raise PrefMMTInputError(f"missing pair keys {missing}", file=source, field=missing[0],
+                                expected=f"keys {PAIR_KEYS}")
+    out = {}
+    for k in PAIR_KEYS:
+        dtype = jnp.int32 if k.startswith("timestep") else jnp.float32
+        out[k] = jnp.asarray(batch[k], dtype)
+    n, steps = out["observations"].shape[:2]
+    checks = {"observations": (n, steps, out["observations"].shape[-1]),
+              "observations_2": (n, steps, out["observations"].shape[-1]),
+              "actions": (n, steps, out["actions"].shape[-1]),
+              "actions_2": (n, steps, out["actions"].shape[-1]),
+              "timestep_1": (n, steps), "timestep_2": (n, steps), "labels": (n, 2)}
+    for k, shape in checks.items():
+        if out[k].shape != shape:
+            raise PrefMMTInputError(f"shape {out[k].shape} does not match the other pair arrays",
+                                    file=source, field=k, expected=str(shape))
+    return out
+
+
+def num_pairs(pairs: dict) -> int:
+    return int(pairs["labels"].shape[0])
+
+
+def pair_scores(params, model_cfg, train_cfg: RewardTrainConfig, obs_dim: int, act_dim: int,
+                batch: dict, *, train: bool, dropout_key) -> jax.Array:
+    """Scores [2, B] of both segments; one dropout key shared by the two (vmap, unbatched key)."""
+    module = model_api.build_module(model_cfg, obs_dim, act_dim)
+    reduction = model_api.score_reduction(model_cfg)
+    # Compute dtype (e.g. bfloat16) is the model config's `dtype`; params stay float32.
+    observations = jnp.stack([batch["observations"], batch["observations_2"]])
+    actions = jnp.stack([batch["actions"], batch["actions_2"]])
+    timesteps = jnp.stack([batch["timestep_1"], batch["timestep_2"]])
+    mask = jnp.ones(timesteps.shape, jnp.float32)  # training never has padding (PT)
+
+    def score_one(obs, act, ts, m):
+        rewards, aux = module.apply({"params": params}, obs, act, ts, m, train=train,
+                                    rngs={"dropout": dropout_key})
+        terms = aux.get("score_terms", rewards) if isinstance(aux, dict) else rewards
+        terms = jnp.reshape(terms, ts.shape).astype(jnp.float32)
+        return segment_score(terms, m, reduction)
+
+    return jax.vmap(score_one)(observations, actions, timesteps, mask)
+
+
+def _take(pairs: dict, index: jax.Array) -> dict:
+    return {k: jnp.take(v, index, axis=0) for k, v in pairs.items()}
+
+
+def _metric_sums(scores, labels, weights) -> dict:
+    losses = bt_pair_losses(scores[0], scores[1], labels)
+    acc = bt_accuracy(scores[0], scores[1], labels, weights)
+    return {"loss_sum": (losses * weights).sum(), "n_pairs": weights.sum(),
+            "n_correct": acc["n_correct"], "n_decisive": acc["n_decisive"], "n_ties": acc["n_ties"]}
+
+
+def _finish(sums: dict) -> dict:
+    return {"loss": sums["loss_sum"] / jnp.maximum(sums["n_pairs"], 1.0),
+            "accuracy": sums["n_correct"] / jnp.maximum(sums["n_decisive"], 1.0),
+            "n_ties": sums["n_ties"], "n_pairs": sums["n_pairs"]}
+
+
+def _update(state: RewardTrainState, params, opt_state, step, batch, weights, dropout_key):
+    """One AdamW/Adam step on a (weighted) minibatch; returns new params, opt state, metric sums."""
+    def loss_fn(p):
+        scores = pair_scores(p, state.model_cfg, state.train_cfg, state.obs_dim, state.act_dim, batch,
+                             train=True, dropout_key=dropout_key)
+        losses = bt_pair_losses(scores[0], scores[1], batch["labels"])
+        return (losses * weights).sum() / jnp.maximum(weights.sum(), 1.0), scores
+
+    (_, scores), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    opt_state = _set_hyperparams(opt_state, state.train_cfg, state.hparams, step)
+    updates, opt_state = make_optimizer(state.train_cfg).update(grads, opt_state, params)
+    params = optax.apply_updates(params, updates)
+    return params, opt_state, _metric_sums(jax.lax.stop_gradient(scores), batch["labels"], weights)
+
+
+def _epoch(state: RewardTrainState, pairs: dict):
+    n = num_pairs(pairs)
+    cfg = state.train_cfg
+    if n != cfg.num_query:
+        raise PrefMMTInputError(f"{n} training pairs but the train config says num_query={cfg.num_query} "
+                                "(it sets PT's schedule arithmetic)", field="num_query", expected=str(n))
+    batch_size = cfg.effective_batch_size
+    n_batches = math.ceil(n / batch_size)
+    next_key, perm_key, dropout_key = jax.random.split(state.key, 3)
+    order = jax.random.permutation(perm_key, n)
+    slots = jnp.arange(n_batches * batch_size)
+    index = order[slots % n].reshape(n_batches, batch_size)
+    weights = (slots < n).astype(jnp.float32).reshape(n_batches, batch_size)
+    step_keys = jax.random.split(dropout_key, n_batches)
+
+    def body(carry, xs):
+        params, opt_state, step = carry
+        batch_index, batch_weights, key = xs
+        params, opt_state, sums = _update(state, params, opt_state, step, _take(pairs, batch_index),
+                                          batch_weights, key)
+        return (params, opt_state, step + 1), sums
+
+    (params, opt_state, step), sums = jax.lax.scan(body, (state.params, state.opt_state, state.step),
+                                                   (index, weights, step_keys))
+    sums = jax.tree_util.tree_map(lambda x: x.sum(0), sums)
+    state = state.replace(params=params, opt_state=opt_state, step=step, key=next_key,
+                          epoch=state.epoch + 1)
+    return state, sums
+
+
+def _train_epoch(state: RewardTrainState, pairs: dict):
+    TRACE_COUNTS["train_epoch"] += 1
+    state, sums = _epoch(state, pairs)
+    return state, _finish(sums)
+
+
+def _train_epochs(state: RewardTrainState, pairs: dict, num_epochs):
+    TRACE_COUNTS["train_epochs"] += 1
+
+    def body(_, carry):
+        st, acc = carry
+        st, sums = _epoch(st, pairs)
+        return st, jax.tree_util.tree_map(jnp.add, acc, sums)
+
+    zeros = {k: jnp.zeros((), jnp.float32) for k in ("loss_sum", "n_pairs", "n_correct", "n_decisive", "n_ties")}
+    state, sums = jax.lax.fori_loop(0, num_epochs, body, (state, zeros))
+    return state, _finish(sums)
+
+
+def _evaluate(state: RewardTrainState, pairs: dict):
+    TRACE_COUNTS["evaluate"] += 1
+    return _evaluate_params(state.params, state, pairs)
+
+
+def _evaluate_params(params, state: RewardTrainState, pairs: dict):
+    n = num_pairs(pairs)
+    batch_size = min(state.train_cfg.batch_size, n)
+    n_batches = math.ceil(n / batch_size)
+    slots = jnp.arange(n_batches * batch_size)
+    index = (slots % n).reshape(n_batches, batch_size)
+    weights = (slots < n).astype(jnp.float32).reshape(n_batches, batch_size)
+    key = jax.random.PRNGKey(0)  # unused: train=False
+
+    def body(_, xs):
+        batch_index, batch_weights = xs
+        batch = _take(pairs, batch_index)
+        scores = pair_scores(params, state.model_cfg, state.train_cfg, state.obs_dim, state.act_dim, batch,
+                             train=False, dropout_key=key)
+        return None, _metric_sums(scores, batch["labels"], batch_weights)
+
+    _, sums = jax.lax.scan(body, None, (index, weights))
+    return _finish(jax.tree_util.tree_map(lambda x: x.sum(0), sums))
+
+
+def _train_step(state: RewardTrainState, batch: dict):
+    """One update on `batch` as given (PT's `train(batch)`), key split like an epoch."""
+    next_key, dropout_key = jax.random.split(state.key)
+    weights = jnp.ones(batch["labels"].shape[:1], jnp.float32)
+    params, opt_state, sums = _update(state, state.params, state.opt_state, state.step, batch, weights,
+                                      dropout_key)
+    return state.replace(params=params, opt_state=opt_state, step=state.step + 1, key=next_key), _finish(sums)
+
+
+# model_cfg, train_cfg, obs_dim, act_dim are static (hashable); hparams and key are traced.
+init_state_jit = jax.jit(init_state, static_argnums=(0, 1, 3, 4))
+train_epoch = jax.jit(_train_epoch)
+train_epochs = jax.jit(_train_epochs)
+evaluate = jax.jit(_evaluate)
+evaluate_params = jax.jit(_evaluate_params)
+train_step = jax.jit(_train_step)
+
+# vmapped over a leading seed / hparams axis of the state; pairs are shared.
+train_epoch_many = jax.jit(jax.vmap(_train_epoch, in_axes=(0, None)))
+train_epochs_many = jax.jit(jax.vmap(_train_epochs, in_axes=(0, None, None)))
+evaluate_many = jax.jit(jax.vmap(_evaluate, in_axes=(0, None)))
+evaluate_params_many = jax.jit(jax.vmap(_evaluate_params, in_axes=(0, 0, None)))
+
+
+_learning_rate_jit = jax.jit(learning_rate)
+_learning_rate_many = jax.jit(jax.vmap(learning_rate))
+
+
+def init_many(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHparams, obs_dim: int, act_dim: int,
+              seeds: Sequence[int]) -> RewardTrainState:
+    """A stacked state: one run per seed. `hparams` scalars are shared; arrays of length len(seeds)
+    give each run its own (the sweep axis)."""
+    keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
+    hp = hparams.as_arrays()
+    hp = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (len(seeds),)), hp)
+
+    def one(key, hparams_one):
+        return init_state(model_cfg, train_cfg, hparams_one, obs_dim, act_dim, key)
+
+    return jax.jit(jax.vmap(one))(keys, hp)
+
+
+# ---------------------------------------------------------------------------------------------
+# fit
+
+
+@dataclasses.dataclass
+class FitResult:
+    state: RewardTrainState      # the final state (stacked over seeds for fit_many_seeds)
+    best_params: Any             # lowest held-out loss params (per seed when stacked)
+    best_epoch: Any              # int, or np.ndarray[int] per seed
+    best_loss: Any
+    history: list                # one dict per evaluation (per-seed lists when stacked)
+    stopped_early: bool = False
+
+
+def _event_epochs(train_cfg: RewardTrainConfig, ckpt_every: int) -> list[int]:
+    events = set(range(train_cfg.eval_every, train_cfg.n_epochs + 1, train_cfg.eval_every))
+    if ckpt_every:
+        events |= set(range(ckpt_every, train_cfg.n_epochs + 1, ckpt_every))
+    events.add(train_cfg.n_epochs)
+    return sorted(events)
+
+
+def _progress(total: int, initial: int, enabled: bool, desc: str):
+    from tqdm.auto import tqdm
+    return tqdm(total=total, initial=initial, disable=not enabled, desc=desc, unit="epoch", leave=False)
+
+
+def fit(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHparams, train_pairs: dict,
+        eval_pairs: dict | None = None, *, seed: int | Any = 0, ckpt_dir: str | None = None,
+        ckpt_every: int | None = None, stop_after: int | None = None, progress: bool = True,
+        on_eval: Callable[[dict], None] | None = None) -> FitResult:
+    """Train for `train_cfg.n_epochs` epochs; evaluate every `eval_every`; keep the best params.
+
+    With `ckpt_dir`, a resume checkpoint is written every `ckpt_every` epochs (default
+    `train_cfg.ckpt_every`, or every evaluation when that is 0) and at the end, and an existing one
+    is resumed from: the result equals an uninterrupted run. `stop_after` ends this call after that
+    many epochs (a time slice of a longer job; resume with the same arguments).
+    """
+    from prefmmt_jax.training import checkpoint as ckpt
+
+    train_pairs = prepare_pairs(train_pairs, source="train pairs")
+    eval_pairs = prepare_pairs(eval_pairs, source="held-out pairs") if eval_pairs is not None else None
+    obs_dim = int(train_pairs["observations"].shape[-1])
+    act_dim = int(train_pairs["actions"].shape[-1])
+    if ckpt_every is None:
+        ckpt_every = train_cfg.ckpt_every or train_cfg.eval_every
+    ckpt_every = ckpt_every if ckpt_dir else 0
+
+    history: list[dict] = []
+    best_params, best_loss, best_epoch, bad_evals = None, math.inf, 0, 0
+    resumed = ckpt.latest_checkpoint(ckpt_dir) if ckpt_dir else None
+    if resumed is not None:
+        restored = ckpt.load_checkpoint(resumed, expect=(model_cfg, train_cfg, obs_dim, act_dim))
+        state, best_params = restored.state, restored.best_params
+        history, best_loss, best_epoch = restored.history, restored.best_loss, restored.best_epoch
+        bad_evals = restored.extra.get("bad_evals", 0)
+        if restored.extra.get("stopped_early"):
+            return FitResult(state, best_params, best_epoch, best_loss, history, True)
+    else:
+        state = init_state_jit(model_cfg, train_cfg, hparams, obs_dim, act_dim, as_raw_key(seed))
+    done = int(state.epoch)
+    stopped_early = False
+    last_stop = train_cfg.n_epochs if stop_after is None else min(train_cfg.n_epochs, done + stop_after)
+    bar = _progress(train_cfg.n_epochs, done, progress, f"{model_api.model_name(model_cfg)} reward")
+    try:
+        for event in _event_epochs(train_cfg, ckpt_every):
+            if event <= done:
+                continue
+            if event > last_stop:
+                break
+            state, train_metrics = train_epochs(state, train_pairs, jnp.int32(event - done))
+            bar.update(event - done)
+            done = event
+            if event % train_cfg.eval_every == 0 or event == train_cfg.n_epochs:
+                held = evaluate(state, eval_pairs) if eval_pairs is not None else None
+                selection = float(held["loss"]) if held is not None else float(train_metrics["loss"])
+                row = {"epoch": event, "step": int(state.step), "lr": float(_learning_rate_jit(state)),
+                       "train_loss": float(train_metrics["loss"]), "train_acc": float(train_metrics["accuracy"])}
+                if held is not None:
+                    row.update(eval_loss=float(held["loss"]), eval_acc=float(held["accuracy"]),
+                               eval_ties=int(held["n_ties"]))
+                history.append(row)
+                # PT's EarlyStopping: an evaluation counts as progress only if it beats the best
+                # loss seen so far by min_delta.
+                if selection < best_loss - train_cfg.min_delta:
+                    bad_evals = 0
+                else:
+                    bad_evals += 1
+                if selection < best_loss:
+                    best_loss, best_epoch = selection, event
+                    best_params = state.params
+                bar.set_postfix(train=f"{row['train_loss']:.3f}",
+                                held=f"{row.get('eval_loss', float('nan')):.3f}")
+                if on_eval is not None:
+                    on_eval(row)
+                if train_cfg.early_stop and bad_evals >= train_cfg.patience:
+                    stopped_early = True
+            if ckpt_dir and (stopped_early or event == train_cfg.n_epochs or
+                             (ckpt_every and event % ckpt_every == 0)):
+                ckpt.save_checkpoint(ckpt_dir, state, best_params=best_params, history=history,
+                                     best_loss=best_loss, best_epoch=best_epoch,
+                                     extra={"bad_evals": bad_evals, "stopped_early": stopped_early})
+            if stopped_early:
+                break
+    finally:
+        bar.close()
+    if best_params is None:
+        best_params = state.params
+    return FitResult(state, best_params, best_epoch, best_loss, history, stopped_early)
+
+
+def fit_many_seeds(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHparams, train_pairs: dict,
+                   eval_pairs: dict | None = None, *, seeds: Sequence[int] = (0,),
+                   progress: bool = True) -> FitResult:
+    """`fit` for several seeds (and per-seed hparams) in one vmapped program. No checkpoints."""
+    train_pairs = prepare_pairs(train_pairs, source="train pairs")
+    eval_pairs = prepare_pairs(eval_pairs, source="held-out pairs") if eval_pairs is not None else None
+    obs_dim = int(train_pairs["observations"].shape[-1])
+    act_dim = int(train_pairs["actions"].shape[-1])
+    n_runs = len(seeds)
+    state = init_many(model_cfg, train_cfg, hparams, obs_dim, act_dim, seeds)
+    best_params = state.params
+    best_loss = np.full(n_runs, np.inf)
+    best_epoch = np.zeros(n_runs, np.int64)
+    history: list[list[dict]] = [[] for _ in range(n_runs)]
+    done = 0
+    bar = _progress(train_cfg.n_epochs, 0, progress, f"{model_api.model_name(model_cfg)} x{n_runs} seeds")
+    try:
+        for event in _event_epochs(train_cfg, 0):
+            state, train_metrics = train_epochs_many(state, train_pairs, jnp.int32(event - done))
+            bar.update(event - done)
+            done = event
+            held = evaluate_many(state, eval_pairs) if eval_pairs is not None else None
+            selection = np.asarray(held["loss"] if held is not None else train_metrics["loss"])
+            improved = selection < best_loss
+            best_loss = np.where(improved, selection, best_loss)
+            best_epoch = np.where(improved, event, best_epoch)
+            mask = jnp.asarray(improved)
+            best_params = jax.tree_util.tree_map(
+                lambda new, old: jnp.where(mask.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
+                state.params, best_params)
+            lr = np.asarray(_learning_rate_many(state))
+            for r in range(n_runs):
+                row = {"epoch": event, "step": int(state.step[r]), "lr": float(lr[r]),
+                       "train_loss": float(train_metrics["loss"][r]),
+                       "train_acc": float(train_metrics["accuracy"][r])}
+                if held is not None:
+                    row.update(eval_loss=float(held["loss"][r]), eval_acc=float(held["accuracy"][r]),
+                               eval_ties=int(held["n_ties"][r]))
+                history[r].append(row)
+    finally:
+        bar.close()
+    return FitResult(state, best_params, best_epoch, best_loss, history)

@@ -1,0 +1,90 @@
+"""`python -m prefmmt_jax.train_reward` end to end on a tiny HDF5 + label files written here."""
+import csv
+import json
+import os
+
+import numpy as np
+import pytest
+
+from prefmmt_jax.data import PreferenceLabels, save_labels, write_d4rl_hdf5, write_pt_labels
+from prefmmt_jax.train_reward import main
+from prefmmt_jax.training.reward_model import load_reward_model
+
+ENV, QUERY_LEN, N_ROWS = "toy-medium-v2", 8, 400
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cli")
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(N_ROWS, 3)).astype(np.float32)
+    act = rng.uniform(-1, 1, size=(N_ROWS, 2)).astype(np.float32)
+    timeouts = np.zeros(N_ROWS, bool)
+    timeouts[199::200] = True  # two episodes of 200 steps
+    data = {"observations": obs, "actions": act, "rewards": act.sum(1).astype(np.float32),
+            "terminals": np.zeros(N_ROWS, bool), "timeouts": timeouts}
+    dataset = root / f"{ENV}.hdf5"
+    write_d4rl_hdf5(dataset, data, {"env": ENV})
+    starts_1 = rng.integers(0, 190 - QUERY_LEN, size=40)
+    starts_2 = rng.integers(200, 398 - QUERY_LEN, size=40)
+    raw = rng.integers(-1, 2, size=40)
+    labels = PreferenceLabels.from_raw(starts_1, starts_2, raw, query_len=QUERY_LEN, metadata={"source": "test"})
+    ours = root / "ours"
+    ours.mkdir()
+    save_labels(ours / f"{ENV}.npz", labels)
+    pt_root = root / "pt"
+    write_pt_labels(pt_root / ENV, PreferenceLabels.from_raw(starts_1, starts_2, raw, query_len=100))
+    return {"root": root, "dataset": dataset, "ours": ours, "pt": pt_root}
+
+
+def common(files, out, *extra):
+    return ["--env", ENV, "--dataset", str(files["dataset"]), "--preset", "tiny", "--num_query", "30",
+            "--batch_size", "16", "--n_epochs", "4", "--eval_every", "2", "--seed", "1",
+            "--output_dir", str(out), "--no_progress", *extra]
+
+
+def test_cli_trains_writes_outputs_and_resumes(files, tmp_path, capsys):
+    out = tmp_path / "logs"
+    rc = main(common(files, out, "--data_dir", str(files["ours"]), "--model_type", "MR", "--export_pt"))
+    assert rc == 0
+    run_dir = out / ENV / "MR" / "s1"
+    names = set(os.listdir(run_dir))
+    assert {"metrics.csv", "metrics.json", "learning_curves.png", "best_reward_model", "final_reward_model",
+            "checkpoints", "model.pkl", "best_model.pkl"} <= names
+    with open(run_dir / "metrics.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [int(r["epoch"]) for r in rows] == [2, 4]
+    assert all(0.0 < float(r["eval_loss"]) < 5.0 for r in rows)
+    summary = json.loads((run_dir / "metrics.json").read_text())
+    assert summary["model_type"] == "MR" and summary["n_train"] == 27 and summary["n_heldout"] == 3
+    assert summary["train_config"]["num_query"] == 27 and summary["query_len"] == QUERY_LEN
+    assert (run_dir / "learning_curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    model = load_reward_model(str(run_dir))
+    assert model.name == "MR" and (model.obs_dim, model.act_dim) == (3, 2)
+    rewards = model.rewards(np.zeros((2, QUERY_LEN, 3)), np.zeros((2, QUERY_LEN, 2)))
+    assert rewards.shape == (2, QUERY_LEN)
+    # rerunning the same command resumes from the last checkpoint: nothing left to train
+    rc = main(common(files, out, "--data_dir", str(files["ours"]), "--model_type", "MR"))
+    assert rc == 0
+    again = json.loads((run_dir / "metrics.json").read_text())
+    assert again["history"] == summary["history"] and again["epochs_done"] == 4
+
+
+def test_cli_pt_label_folder_needs_trust(files, tmp_path, capsys):
+    out = tmp_path / "logs"
+    args = common(files, out, "--data_dir", str(files["pt"]), "--model_type", "MR", "--query_len", str(QUERY_LEN),
+                  "--selection", "last_k")
+    assert main(args) == 2
+    assert "trust_pickle" in capsys.readouterr().err
+    # PT's D4RL label files do not record T; --query_len gives it (PT's flag)
+    assert main(args + ["--trust_pickle"]) == 0
+    summary = json.loads((out / ENV / "MR" / "s1" / "metrics.json").read_text())
+    assert summary["selection"] == "last_k" and summary["n_train"] == 30 and summary["n_heldout"] == 3
+    assert summary["train_config"]["optimizer"] == "adam" and summary["hparams"]["lr"] == pytest.approx(3e-4)
+
+
+def test_cli_rejects_unknown_model_and_missing_labels(files, tmp_path, capsys):
+    assert main(common(files, tmp_path, "--data_dir", str(files["ours"]), "--model_type", "GPT")) == 2
+    assert "model_type" in capsys.readouterr().err
+    assert main(common(files, tmp_path, "--data_dir", str(tmp_path / "none"), "--model_type", "MR")) == 2
+    assert "no label file" in capsys.readouterr().err
