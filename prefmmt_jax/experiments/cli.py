@@ -1,0 +1,97 @@
+"""``python -m prefmmt_jax.experiments.cli [--quick] [--seeds 0,1] [--tasks a,b] [--methods X,Y]``
+
+Runs (or resumes) Table 1 and writes ``results/table1.{jsonl,md,csv,tex}`` and per-task learning
+curves.  ``--quick`` is the small CPU preset (``make reproduce-table1 QUICK=1``); the default is the
+paper's protocol.  Data: ``--data_source auto`` uses the real D4RL HDF5 files + PT's human labels
+when both ``--d4rl_dir`` (or ``D4RL_DATASET_DIR``) and ``--labels_dir`` are given, else the
+project's own generated datasets and labels; MetaWorld rows always use generated data.
+``--render_only`` rebuilds the tables and plots from the records without training.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+from prefmmt_jax.experiments import config as tcfg
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m prefmmt_jax.experiments.cli",
+                                description="Reproduce Table 1 of the PrefMMT paper (resumable).")
+    p.add_argument("--quick", action="store_true", help="small CPU preset (a few tasks, tiny models)")
+    p.add_argument("--seeds", help="comma-separated seeds, e.g. 0,1,2,3,4")
+    p.add_argument("--tasks", help="comma-separated tasks, e.g. hopper-medium-replay,drawer-open "
+                                   f"(known: {', '.join(tcfg.TASKS)})")
+    p.add_argument("--methods", help=f"comma-separated methods (known: {', '.join(tcfg.METHODS)})")
+    p.add_argument("--results_dir", default=None, help="where table1.jsonl and the tables go (default results)")
+    p.add_argument("--data_source", choices=tcfg.SOURCES, default=None)
+    p.add_argument("--data_preset", default=None, help="preset of the generated datasets (tiny | full)")
+    p.add_argument("--d4rl_dir", default=None, help="folder of D4RL HDF5 files (default $D4RL_DATASET_DIR)")
+    p.add_argument("--labels_dir", default=None, help="folder of PT's human labels")
+    p.add_argument("--trust_pickle", action="store_true", help="allow reading PT's pickled label files")
+    p.add_argument("--cache_dir", default=None, help="cache of generated data (default $PREFMMT_DATA)")
+    p.add_argument("--iql_updates", type=int, default=None)
+    p.add_argument("--reward_epochs", type=int, default=None)
+    p.add_argument("--seq_len", type=int, default=None, help="relabel window length (PT default 25)")
+    p.add_argument("--render_only", action="store_true", help="only rebuild tables/plots from the records")
+    p.add_argument("--no_progress", action="store_true")
+    p.add_argument("--no_compile_cache", action="store_true",
+                   help="do not use jax's persistent compilation cache (<data cache>/jax_cache)")
+    return p
+
+
+def config_from_args(args) -> tcfg.Table1Config:
+    overrides = {}
+    for name, kind in (("seeds", int), ("tasks", str), ("methods", str)):
+        value = tcfg.parse_list(getattr(args, name), kind)
+        if value is not None:
+            if name == "tasks":
+                value = tuple(tcfg.task_spec(t).name for t in value)
+            overrides[name] = value
+    for name in ("results_dir", "data_source", "data_preset", "labels_dir", "cache_dir",
+                 "iql_updates", "reward_epochs", "seq_len"):
+        if getattr(args, name) is not None:
+            overrides[name] = getattr(args, name)
+    d4rl_dir = args.d4rl_dir or os.environ.get("D4RL_DATASET_DIR")
+    if d4rl_dir:
+        overrides["d4rl_dir"] = d4rl_dir
+    if args.trust_pickle:
+        overrides["trust_pickle"] = True
+    return tcfg.preset_config("quick" if args.quick else "full", **overrides)
+
+
+def enable_compile_cache(cfg: tcfg.Table1Config) -> str:
+    """Reuse compiled XLA programs across runs and resumes (a resumed sweep skips most compiles)."""
+    import jax
+    root = cfg.cache_dir or os.environ.get("PREFMMT_DATA") or os.path.join(os.path.expanduser("~"), ".cache",
+                                                                           "prefmmt_jax")
+    path = os.path.join(root, "jax_cache")
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return path
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from prefmmt_jax.parallel import is_main_process, maybe_initialize_distributed
+    maybe_initialize_distributed()
+    cfg = config_from_args(args)
+    if not args.no_compile_cache:
+        enable_compile_cache(cfg)
+    from prefmmt_jax.experiments import runner
+    log = print if is_main_process() else (lambda *_: None)
+    if args.render_only:
+        runner.write_outputs_for(cfg, runner.selected_records(cfg), log=log)
+        return 0
+    from prefmmt_jax.experiments.stages import real_stages
+    t0 = time.time()
+    runner.run_table1(cfg, real_stages(), progress=not args.no_progress, log=log)
+    log(f"Table 1 ({cfg.preset}) done in {time.time() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

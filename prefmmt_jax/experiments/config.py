@@ -1,0 +1,232 @@
+"""The declarative config of Table 1: tasks x methods x seeds, sizes, schedules and data sources.
+
+Everything the runner does is fixed by one frozen ``Table1Config``; ``preset_config('full')`` is
+the paper's protocol (PT's sizes, 1M IQL updates), ``preset_config('quick')`` is the small CPU
+run of the README.  ``--tasks/--methods/--seeds`` select a sub-table of either.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from dataclasses import dataclass, field
+
+from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.experiments.paper_table1 import METHODS as PAPER_METHODS
+
+METHODS: tuple[str, ...] = PAPER_METHODS     # column order of the paper
+ORACLE = "IQL"                               # IQL on the task reward; excluded from "best"
+POLICY_METHODS = ("CPL",)                    # learn the policy straight from preferences
+REWARD_MODEL_METHODS = ("MR", "PrefLSTM", "PT", "PrefIntra", "PrefInter", "PrefMMT")
+DOMAINS = ("gym", "antmaze", "metaworld")
+DOMAIN_TITLES = {"gym": "Gym-Average", "antmaze": "AntMaze-Average", "metaworld": "MetaWorld-Average"}
+SOURCES = ("auto", "generated", "pt_d4rl")
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One row of the table."""
+    name: str                   # our (generated) name, e.g. "hopper-medium-replay"
+    domain: str                 # "gym" | "antmaze" | "metaworld"
+    title: str                  # the row label of the paper
+    d4rl_id: str | None         # "hopper-medium-replay-v2"; None for MetaWorld (no public labels)
+    horizon: int                # max episode steps (PT's H for the reward normalisation)
+
+    @property
+    def has_pt_labels(self) -> bool:
+        return self.d4rl_id is not None
+
+
+def _gym(name):
+    return TaskSpec(name, "gym", f"{name}-v2", f"{name}-v2", 1000)
+
+
+def _ant(name):
+    return TaskSpec(name, "antmaze", f"{name}-v2", f"{name}-v2", 1000)
+
+
+def _mw(name):
+    return TaskSpec(name, "metaworld", name.replace("-", " ").title(), None, 500)
+
+
+TASK_SPECS: dict[str, TaskSpec] = {t.name: t for t in (
+    _gym("walker2d-medium-expert"), _gym("walker2d-medium-replay"),
+    _gym("hopper-medium-expert"), _gym("hopper-medium-replay"),
+    _ant("antmaze-large-play"), _ant("antmaze-large-diverse"),
+    _ant("antmaze-medium-play"), _ant("antmaze-medium-diverse"),
+    _mw("sweep-into"), _mw("drawer-open"), _mw("button-press"), _mw("window-close"),
+)}
+TASKS: tuple[str, ...] = tuple(TASK_SPECS)
+
+
+def task_spec(name: str) -> TaskSpec:
+    """Accept our name, the D4RL id (``-v2``) or MetaWorld's ``-v2``/``-v3`` name."""
+    key = name.strip()
+    for suffix in ("-v2", "-v3"):
+        if key.endswith(suffix):
+            key = key[: -len(suffix)]
+    key = key.removeprefix("metaworld_")
+    if key not in TASK_SPECS:
+        raise PrefMMTInputError(f"unknown task {name!r}", field="tasks",
+                                expected="one of " + ", ".join(TASKS))
+    return TASK_SPECS[key]
+
+
+@dataclass(frozen=True)
+class EvalSchedule:
+    every: int          # evaluate every this many IQL/CPL updates (and once at the end)
+    episodes: int
+
+
+@dataclass(frozen=True)
+class IQLSettings:
+    """PT/IQL settings per domain (pt_contract.md §6.3); MetaWorld uses the MuJoCo config."""
+    expectile: float
+    temperature: float
+
+
+IQL_BY_DOMAIN = {"gym": IQLSettings(0.7, 3.0), "antmaze": IQLSettings(0.9, 10.0),
+                 "metaworld": IQLSettings(0.7, 3.0)}
+
+
+@dataclass(frozen=True)
+class Table1Config:
+    tasks: tuple[str, ...] = TASKS
+    methods: tuple[str, ...] = METHODS
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    preset: str = "full"
+    # preference data (prefmmt_model.md §2.8: the same 100 queries for every model)
+    num_query: int = 100
+    query_len: int | None = None          # segment length; None = the labels' own (PT: 100)
+    # reward model
+    model_preset: str = "paper"           # models.get_config preset
+    reward_epochs: int = 10_000
+    reward_batch_size: int = 256
+    # relabelling (pt_contract.md §4.3; PT's default window is 25)
+    seq_len: int = 25
+    relabel_batch_size: int = 4096        # windows per relabel call (memory knob only)
+    # IQL
+    iql_updates: int = 1_000_000
+    iql_batch_size: int = 256
+    iql_hidden: tuple[int, ...] = (256, 256)
+    iql_chunk: int = 5_000               # updates per jitted scan call (progress granularity)
+    # CPL (prefmmt_model.md §5.4)
+    cpl_updates: int = 500_000
+    cpl_batch_size: int = 48              # pairs (= CPL's 96 segments)
+    cpl_hidden: tuple[int, ...] = (512, 512)
+    cpl_warmup: int = 10_000
+    # evaluation (pt_contract.md §6.3)
+    eval_gym: EvalSchedule = EvalSchedule(5_000, 10)
+    eval_antmaze: EvalSchedule = EvalSchedule(100_000, 100)
+    eval_metaworld: EvalSchedule = EvalSchedule(5_000, 10)
+    eval_max_steps: int | None = None     # cap on episode length (tests only; None = the env's)
+    # data sources
+    data_source: str = "auto"             # auto | generated | pt_d4rl
+    data_preset: str = "full"             # generate.ensure_task_data preset
+    d4rl_dir: str | None = None
+    labels_dir: str | None = None
+    trust_pickle: bool = False
+    cache_dir: str | None = None          # generated data cache (default: generate's own)
+    results_dir: str = "results"
+
+    def __post_init__(self):
+        for t in self.tasks:
+            task_spec(t)
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad:
+            raise PrefMMTInputError(f"unknown method(s) {bad}", field="methods",
+                                    expected="some of " + ", ".join(METHODS))
+        if not self.seeds:
+            raise PrefMMTInputError("no seeds selected", field="seeds", expected="at least one seed")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise PrefMMTInputError(f"repeated seeds {self.seeds}", field="seeds", expected="distinct seeds")
+        if self.data_source not in SOURCES:
+            raise PrefMMTInputError(f"unknown data source {self.data_source!r}", field="data_source",
+                                    expected=" | ".join(SOURCES))
+        if self.query_len is not None and self.query_len < 1:
+            raise PrefMMTInputError(f"query_len must be >= 1, got {self.query_len}", field="query_len",
+                                    expected="a positive integer or None (the labels' length)")
+        for name in ("num_query", "seq_len", "reward_epochs", "iql_updates",
+                     "iql_batch_size", "iql_chunk", "cpl_updates", "reward_batch_size"):
+            if getattr(self, name) < 1:
+                raise PrefMMTInputError(f"{name} must be >= 1, got {getattr(self, name)}", field=name,
+                                        expected="a positive integer")
+
+    # ----------------------------------------------------------------- derived
+    @property
+    def task_specs(self) -> tuple[TaskSpec, ...]:
+        return tuple(task_spec(t) for t in self.tasks)
+
+    def eval_schedule(self, task: str) -> EvalSchedule:
+        return getattr(self, f"eval_{task_spec(task).domain}")
+
+    def iql_settings(self, task: str) -> IQLSettings:
+        return IQL_BY_DOMAIN[task_spec(task).domain]
+
+    def source_for(self, task: str) -> str:
+        """'pt_d4rl' (real D4RL HDF5 + PT human labels) or 'generated' (this project's data)."""
+        spec = task_spec(task)
+        if self.data_source == "generated" or not spec.has_pt_labels:
+            return "generated"       # MetaWorld labels are not public: always generated
+        have_dirs = bool(self.d4rl_dir) and bool(self.labels_dir)
+        if self.data_source == "pt_d4rl":
+            if not have_dirs:
+                raise PrefMMTInputError(
+                    "data source pt_d4rl needs the D4RL HDF5 folder and PT's label folder",
+                    field="d4rl_dir/labels_dir",
+                    expected="--d4rl_dir (or D4RL_DATASET_DIR) and --labels_dir")
+            return "pt_d4rl"
+        return "pt_d4rl" if have_dirs else "generated"
+
+    def run_keys(self, task: str) -> list[tuple[str, str, int]]:
+        return [(task, m, s) for m in self.methods for s in self.seeds]
+
+    def replace(self, **changes) -> "Table1Config":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    def fingerprint(self, task: str) -> dict:
+        """What a finished record of ``task`` depends on (a record made under other sizes is stale)."""
+        keys = ("preset", "num_query", "query_len", "model_preset", "reward_epochs",
+                "reward_batch_size", "seq_len", "iql_updates", "iql_batch_size", "iql_hidden",
+                "cpl_updates", "cpl_batch_size", "cpl_hidden", "cpl_warmup", "data_preset",
+                "eval_max_steps")
+        fp = {k: getattr(self, k) for k in keys}
+        fp["iql_hidden"] = list(self.iql_hidden)
+        fp["cpl_hidden"] = list(self.cpl_hidden)
+        fp["eval"] = dataclasses.asdict(self.eval_schedule(task))
+        fp["source"] = self.source_for(task)
+        return fp
+
+
+QUICK_TASKS = ("hopper-medium-replay", "drawer-open")
+
+
+def preset_config(preset: str = "full", **overrides) -> Table1Config:
+    """'full' = the paper's protocol on the GPU; 'quick' = the ~10-minute CPU run (QUICK=1)."""
+    if preset == "full":
+        base = Table1Config(d4rl_dir=os.environ.get("D4RL_DATASET_DIR"))
+    elif preset == "quick":
+        base = Table1Config(
+            tasks=QUICK_TASKS, seeds=(0,), preset="quick",
+            num_query=100, model_preset="tiny",
+            reward_epochs=30, reward_batch_size=32,
+            seq_len=10, relabel_batch_size=4096,
+            iql_updates=2_000, iql_batch_size=64, iql_hidden=(64, 64), iql_chunk=1_000,
+            cpl_updates=1_000, cpl_batch_size=16, cpl_hidden=(64, 64), cpl_warmup=100,
+            eval_gym=EvalSchedule(1_000, 2), eval_antmaze=EvalSchedule(1_000, 2),
+            eval_metaworld=EvalSchedule(1_000, 2),
+            data_source="generated", data_preset="tiny",
+            d4rl_dir=os.environ.get("D4RL_DATASET_DIR"))
+    else:
+        raise PrefMMTInputError(f"unknown preset {preset!r}", field="preset", expected="full | quick")
+    return dataclasses.replace(base, **overrides) if overrides else base
+
+
+def parse_list(text: str | None, kind=str) -> tuple | None:
+    """'a,b , c' -> ('a','b','c'); None/'' -> None."""
+    if text is None or not str(text).strip():
+        return None
+    return tuple(kind(x.strip()) for x in str(text).split(",") if x.strip())

@@ -1,0 +1,164 @@
+"""Result records of Table 1: one JSON object per finished (task, method, seed) run.
+
+The store is a JSONL file rewritten whole on every append (tmp file + fsync + ``os.replace``),
+so a killed sweep never leaves a half-written record.  Reading still tolerates a torn *last* line
+(a file appended to by other tools) and rejects damage anywhere else with the line number.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+import tempfile
+import warnings
+from dataclasses import asdict, dataclass, field
+
+from prefmmt_jax.errors import PrefMMTInputError
+
+RECORD_VERSION = 1
+_REQUIRED = ("task", "method", "seed", "preset", "score", "history")
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What a learner returns for one run: the final score and the eval history."""
+    score: float                                 # last evaluation: normalised score or success %
+    history: tuple[tuple[int, float], ...]       # (update step, score) at every evaluation
+    extra: dict = field(default_factory=dict)    # e.g. raw returns, success, losses
+
+
+@dataclass(frozen=True)
+class ResultRecord:
+    task: str
+    method: str
+    seed: int
+    preset: str
+    source: str                                  # "generated" | "pt_d4rl"
+    score: float
+    history: tuple[tuple[int, float], ...]
+    fingerprint: dict = field(default_factory=dict)
+    wall_s: float = 0.0
+    extra: dict = field(default_factory=dict)
+    version: int = RECORD_VERSION
+
+    @property
+    def key(self) -> tuple[str, str, int, str]:
+        return (self.task, self.method, int(self.seed), self.preset)
+
+    def to_json(self) -> str:
+        d = asdict(self)
+        d["history"] = [[int(s), float(v)] for s, v in self.history]
+        return json.dumps(d, sort_keys=True, allow_nan=True)
+
+    @classmethod
+    def from_dict(cls, d: dict, *, file=None, line=None) -> "ResultRecord":
+        missing = [k for k in _REQUIRED if k not in d]
+        if missing:
+            raise PrefMMTInputError(f"line {line}: record lacks {missing}", file=file, field=missing[0],
+                                    expected="a Table 1 result record")
+        try:
+            history = tuple((int(s), float(v)) for s, v in d["history"])
+            return cls(task=str(d["task"]), method=str(d["method"]), seed=int(d["seed"]),
+                       preset=str(d["preset"]), source=str(d.get("source", "generated")),
+                       score=float(d["score"]), history=history,
+                       fingerprint=dict(d.get("fingerprint", {})), wall_s=float(d.get("wall_s", 0.0)),
+                       extra=dict(d.get("extra", {})), version=int(d.get("version", RECORD_VERSION)))
+        except (TypeError, ValueError) as err:
+            raise PrefMMTInputError(f"line {line}: bad record ({err})", file=file, field="history/score",
+                                    expected="numbers") from err
+
+
+def _json_safe(x):
+    """Make numpy scalars/arrays and NaN-free floats JSON-able (for ``extra``)."""
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if hasattr(x, "tolist"):
+        return _json_safe(x.tolist())
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def make_record(task, method, seed, preset, source, result: RunResult, fingerprint=None,
+                wall_s=0.0) -> ResultRecord:
+    return ResultRecord(task=task, method=method, seed=int(seed), preset=preset, source=source,
+                        score=float(result.score),
+                        history=tuple((int(s), float(v)) for s, v in result.history),
+                        fingerprint=_json_safe(dict(fingerprint or {})), wall_s=float(wall_s),
+                        extra=_json_safe(dict(result.extra)))
+
+
+def atomic_write_text(path: pathlib.Path, text: str) -> None:
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_bytes(path: pathlib.Path, data: bytes) -> None:
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+class ResultStore:
+    """``results/table1.jsonl``: read, look up, and atomically add records."""
+
+    def __init__(self, path):
+        self.path = pathlib.Path(path)
+
+    def read(self) -> list[ResultRecord]:
+        if not self.path.exists():
+            return []
+        lines = self.path.read_text().splitlines()
+        records = []
+        for i, line in enumerate(lines, start=1):
+            if not line.strip():
+                continue
+            try:
+                d = json.loads(line)
+            except json.JSONDecodeError as err:
+                if i == len(lines):
+                    warnings.warn(f"{self.path}: ignoring a torn last line ({err})")
+                    continue
+                raise PrefMMTInputError(f"line {i} is not JSON ({err})", file=str(self.path),
+                                        field=f"line {i}", expected="one JSON record per line") from err
+            records.append(ResultRecord.from_dict(d, file=str(self.path), line=i))
+        return records
+
+    def by_key(self) -> dict:
+        return {r.key: r for r in self.read()}
+
+    def is_done(self, task, method, seed, preset, fingerprint=None) -> bool:
+        rec = self.by_key().get((task, method, int(seed), preset))
+        if rec is None:
+            return False
+        return fingerprint is None or rec.fingerprint == _json_safe(dict(fingerprint))
+
+    def add(self, record: ResultRecord) -> None:
+        """Add (or replace the record of the same key) and rewrite the file atomically."""
+        kept = [r for r in self.read() if r.key != record.key]
+        kept.append(record)
+        atomic_write_text(self.path, "".join(r.to_json() + "\n" for r in kept))

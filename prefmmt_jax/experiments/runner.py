@@ -1,0 +1,223 @@
+"""The resumable Table 1 runner.
+
+For each task: load the data, pick the same queries for every model, train the reward models
+(cached checkpoints per (task, method, seed)), relabel, then run IQL for every (method, seed) of
+the task in ONE vmapped program (oracle included: same dataset shapes, different reward vectors
+and seeds), run CPL separately, and add one record per finished run to ``results/table1.jsonl``.
+A record is only written once its run is finished, so a killed sweep resumes where it stopped.
+
+The work itself is done by a ``Stages`` bundle of plain functions; ``stages.real_stages()`` wires
+the package's components, tests swap in small ones.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import pathlib
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from prefmmt_jax.experiments.config import (ORACLE, POLICY_METHODS, REWARD_MODEL_METHODS,
+                                            Table1Config, TaskSpec)
+from prefmmt_jax.experiments.records import ResultRecord, ResultStore, RunResult, make_record
+
+
+@dataclass
+class TaskData:
+    """Everything the stages of one task share."""
+    spec: TaskSpec
+    source: str                 # "generated" | "pt_d4rl"
+    dataset: Any                # PT/IQL transition dataset (dict of arrays, N transitions)
+    labels: Any                 # all preference labels of the task
+    obs_dim: int
+    act_dim: int
+    info: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Stages:
+    """The pluggable work of the runner.
+
+    load_task(cfg, spec) -> TaskData
+    select_queries(cfg, data) -> queries            (the same queries for every model)
+    train_reward(cfg, data, queries, method, seeds, ckpt_dirs) -> None   (writes the checkpoints)
+    checkpoint_ready(ckpt_dir) -> bool
+    relabel(cfg, data, method, ckpt_dirs) -> float32 [len(ckpt_dirs), N], PT-normalised
+    oracle_rewards(cfg, data) -> float32 [N]        (task reward, IQL's own normalisation)
+    train_iql(cfg, data, rewards [R, N], seeds [R], names [R]) -> list[RunResult] (one program)
+    train_cpl(cfg, data, queries, seeds) -> list[RunResult]
+    """
+    load_task: Callable
+    select_queries: Callable
+    train_reward: Callable
+    checkpoint_ready: Callable
+    relabel: Callable
+    oracle_rewards: Callable
+    train_iql: Callable
+    train_cpl: Callable
+
+
+def results_path(cfg: Table1Config) -> pathlib.Path:
+    return pathlib.Path(cfg.results_dir) / "table1.jsonl"
+
+
+def reward_fingerprint(cfg: Table1Config, task: str) -> str:
+    """A short hash of what a reward checkpoint depends on, so stale checkpoints are not reused."""
+    keys = dict(preset=cfg.preset, num_query=cfg.num_query, query_len=cfg.query_len,
+                model_preset=cfg.model_preset, reward_epochs=cfg.reward_epochs,
+                reward_batch_size=cfg.reward_batch_size, data_preset=cfg.data_preset,
+                source=cfg.source_for(task))
+    return hashlib.sha1(json.dumps(keys, sort_keys=True).encode()).hexdigest()[:10]
+
+
+def _process() -> tuple[int, int]:
+    import jax
+    return jax.process_index(), jax.process_count()
+
+
+def checkpoint_dir(cfg: Table1Config, task: str, method: str, seed: int) -> pathlib.Path:
+    """``<results>/checkpoints/<preset>-<hash>/<task>/<method>/seed<k>``.  On several hosts each
+    process trains (deterministically, identically) into its own ``proc<i>`` folder, so no two
+    processes write the same checkpoint."""
+    root = pathlib.Path(cfg.results_dir) / "checkpoints" / f"{cfg.preset}-{reward_fingerprint(cfg, task)}"
+    index, count = _process()
+    if count > 1:
+        root = root / f"proc{index}"
+    return root / task / method / f"seed{seed}"
+
+
+def pending_runs(cfg: Table1Config, store: ResultStore) -> dict[str, list[tuple[str, int]]]:
+    """task -> [(method, seed)] whose record is missing or was made under other settings."""
+    done = store.by_key()
+    out = {}
+    for spec in cfg.task_specs:
+        fp = json.loads(json.dumps(cfg.fingerprint(spec.name)))
+        todo = []
+        for m in cfg.methods:
+            for s in cfg.seeds:
+                rec = done.get((spec.name, m, int(s), cfg.preset))
+                if rec is None or rec.fingerprint != fp:
+                    todo.append((m, int(s)))
+        out[spec.name] = todo
+    return out
+
+
+def _progress(total, enabled, desc):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+    return tqdm(total=total, desc=desc, unit="run")
+
+
+def run_task(cfg: Table1Config, stages: Stages, spec: TaskSpec, todo: Sequence[tuple[str, int]],
+             store: ResultStore, on_record=None, log=print) -> list[ResultRecord]:
+    """Do the pending runs of one task; add each record to ``store`` as soon as it exists."""
+    fp = cfg.fingerprint(spec.name)
+    written = []
+
+    def add(method, seed, result: RunResult, wall_s, source):
+        rec = make_record(spec.name, method, seed, cfg.preset, source, result, fp, wall_s)
+        if _process()[0] == 0:           # only process 0 writes the results file
+            store.add(rec)
+        written.append(rec)
+        if on_record:
+            on_record(rec)
+
+    data = stages.load_task(cfg, spec)
+    queries = stages.select_queries(cfg, data)
+
+    # -- reward models, relabelled rewards; the oracle uses the task reward
+    names, seeds, reward_rows = [], [], []
+    for method in [m for m in cfg.methods if m in REWARD_MODEL_METHODS]:
+        mseeds = [s for m, s in todo if m == method]
+        if not mseeds:
+            continue
+        dirs = [checkpoint_dir(cfg, spec.name, method, s) for s in mseeds]
+        missing = [(s, d) for s, d in zip(mseeds, dirs) if not stages.checkpoint_ready(d)]
+        if missing:
+            log(f"[{spec.name}] training {method} reward model, seeds {[s for s, _ in missing]}")
+            stages.train_reward(cfg, data, queries, method, tuple(s for s, _ in missing),
+                                [d for _, d in missing])
+        rewards = np.asarray(stages.relabel(cfg, data, method, dirs), dtype=np.float32)
+        if rewards.shape[0] != len(mseeds):
+            raise RuntimeError(f"relabel returned {rewards.shape[0]} reward vectors for {len(mseeds)} seeds")
+        names += [method] * len(mseeds)
+        seeds += mseeds
+        reward_rows += list(rewards)
+    oracle_seeds = [s for m, s in todo if m == ORACLE]
+    if oracle_seeds:
+        oracle = np.asarray(stages.oracle_rewards(cfg, data), dtype=np.float32)
+        names += [ORACLE] * len(oracle_seeds)
+        seeds += oracle_seeds
+        reward_rows += [oracle] * len(oracle_seeds)
+
+    # -- all IQL runs of the task in one vmapped (and sharded) program
+    if reward_rows:
+        log(f"[{spec.name}] IQL: {len(reward_rows)} runs in one program ({', '.join(sorted(set(names)))})")
+        t0 = time.time()
+        results = stages.train_iql(cfg, data, np.stack(reward_rows), tuple(seeds), tuple(names))
+        wall = time.time() - t0
+        if len(results) != len(reward_rows):
+            raise RuntimeError(f"train_iql returned {len(results)} results for {len(reward_rows)} runs")
+        for m, s, res in zip(names, seeds, results):
+            add(m, s, res, wall, data.source)
+
+    # -- CPL learns the policy straight from the preferences
+    for method in [m for m in cfg.methods if m in POLICY_METHODS]:
+        cseeds = [s for m, s in todo if m == method]
+        if not cseeds:
+            continue
+        log(f"[{spec.name}] CPL: {len(cseeds)} runs")
+        t0 = time.time()
+        results = stages.train_cpl(cfg, data, queries, tuple(cseeds))
+        wall = time.time() - t0
+        for s, res in zip(cseeds, results):
+            add(method, s, res, wall, data.source)
+    return written
+
+
+def run_table1(cfg: Table1Config, stages: Stages, *, progress: bool = True, write_outputs: bool = True,
+               log=print) -> list[ResultRecord]:
+    """Run every pending (task, method, seed) of ``cfg``; return all records of the config."""
+    store = ResultStore(results_path(cfg))
+    todo = pending_runs(cfg, store)
+    total = sum(len(v) for v in todo.values())
+    n_all = len(cfg.tasks) * len(cfg.methods) * len(cfg.seeds)
+    log(f"Table 1 ({cfg.preset}): {total} of {n_all} runs to do, results in {results_path(cfg)}")
+    bar = _progress(total, progress and total > 0, "table1 runs")
+    try:
+        for spec in cfg.task_specs:
+            if not todo[spec.name]:
+                continue
+            run_task(cfg, stages, spec, todo[spec.name], store,
+                     on_record=(lambda rec: bar.update(1)) if bar else None, log=log)
+    finally:
+        if bar:
+            bar.close()
+    records = selected_records(cfg, store)
+    if write_outputs and _process()[0] == 0:
+        write_outputs_for(cfg, records, log=log)
+    return records
+
+
+def selected_records(cfg: Table1Config, store: ResultStore | None = None) -> list[ResultRecord]:
+    """The records of this config's tasks x methods x seeds made under its settings."""
+    store = store or ResultStore(results_path(cfg))
+    wanted = {(t, m, int(s)) for t in cfg.tasks for m in cfg.methods for s in cfg.seeds}
+    fps = {t: json.loads(json.dumps(cfg.fingerprint(t))) for t in cfg.tasks}
+    return [r for r in store.read() if r.preset == cfg.preset and (r.task, r.method, r.seed) in wanted
+            and r.fingerprint == fps[r.task]]
+
+
+def write_outputs_for(cfg: Table1Config, records, log=print) -> dict:
+    from prefmmt_jax.experiments import plots, render
+    out_dir = pathlib.Path(cfg.results_dir)
+    paths = render.write_tables(records, cfg.tasks, cfg.methods, out_dir)
+    pngs = plots.plot_all(records, cfg.tasks, out_dir)
+    rows = render.build_rows(records, cfg.tasks, cfg.methods)
+    log(render.render_summary(rows, cfg.methods))
+    log("wrote " + ", ".join(str(p) for p in list(paths.values()) + pngs))
+    return {"tables": paths, "plots": pngs}

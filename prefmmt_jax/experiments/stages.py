@@ -1,0 +1,346 @@
+"""The real stages of the Table 1 runner: the package's data, reward training, relabelling, IQL,
+CPL and evaluation, wired together (``real_stages()``).
+
+Run axis: every IQL run of a task (oracle + reward models x seeds) is one row of a stacked
+``IQLState``; the rows are sharded over the available devices with ``prefmmt_jax.parallel`` (the
+dataset is replicated, the per-run reward vectors are sharded with the states) and evaluated with
+rollouts vmapped over runs x episodes (MJX) or one batched MetaWorld env per run.
+"""
+from __future__ import annotations
+
+import os
+import pathlib
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from prefmmt_jax import parallel as par
+from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.experiments.config import Table1Config, TaskSpec
+from prefmmt_jax.experiments.records import RunResult
+from prefmmt_jax.experiments.runner import Stages, TaskData
+
+QUERY_RULE = "last_k"          # PT's loader: the last num_query labels (prefmmt_model.md §2.8)
+GENERATED_TEACHER = "synthetic"  # the non-Markovian "human" stand-in of prefmmt_jax.generate
+
+# purpose tags folded into a run's seed, so the IQL key of seed s is the same for every method
+_IQL_TAG, _EVAL_TAG, _CPL_TAG = 101, 202, 303
+
+
+# ----------------------------------------------------------------------------- data
+def d4rl_file(d4rl_dir: str, d4rl_id: str) -> pathlib.Path:
+    """The HDF5 of a D4RL id in ``d4rl_dir``: ``<id>.hdf5`` or D4RL's own download name."""
+    root = pathlib.Path(d4rl_dir)
+    stem = d4rl_id.removesuffix("-v2")
+    candidates = [f"{d4rl_id}.hdf5", f"{stem.replace('-', '_')}-v2.hdf5", f"{stem}.hdf5"]
+    if stem.startswith("antmaze"):
+        _, size, kind = stem.split("-")
+        maze = {"medium": "big", "large": "hardest"}[size]
+        multigoal = "True" if kind == "diverse" else "False"
+        candidates.append(f"Ant_maze_{maze}-maze_noisy_multistart_True_multigoal_{multigoal}_sparse_fixed.hdf5")
+    for name in candidates:
+        if (root / name).is_file():
+            return root / name
+    raise PrefMMTInputError(f"no HDF5 for {d4rl_id} in {root}", file=str(root), field="d4rl_dir",
+                            expected="one of " + ", ".join(candidates))
+
+
+def load_task(cfg: Table1Config, spec: TaskSpec) -> TaskData:
+    from prefmmt_jax.data import d4rl, labels as labels_mod
+
+    source = cfg.source_for(spec.name)
+    info = {}
+    if source == "pt_d4rl":
+        path = d4rl_file(cfg.d4rl_dir, spec.d4rl_id)
+        raw = d4rl.load_d4rl_hdf5(path)
+        labels = labels_mod.load_pt_labels(pathlib.Path(cfg.labels_dir) / spec.d4rl_id,
+                                           trust_pickle=cfg.trust_pickle)
+        info.update(hdf5=str(path), reference_source="d4rl", reference_path=None)
+    else:
+        from prefmmt_jax.generate.api import ensure_task_data
+        paths = ensure_task_data(spec.name, cfg.data_preset, cfg.cache_dir, progress=True)
+        raw = d4rl.load_d4rl_hdf5(paths["hdf5"])
+        teachers = {k: v for k, v in paths["labels"].items() if isinstance(v, dict) and "npz" in v}
+        if not teachers:
+            raise PrefMMTInputError(f"generated data of {spec.name} come without labels", file=str(paths["hdf5"]),
+                                    field="labels", expected="labels/<teacher>/npz from ensure_task_data")
+        teacher = GENERATED_TEACHER if GENERATED_TEACHER in teachers else sorted(teachers)[0]
+        labels = labels_mod.load_labels(teachers[teacher]["npz"])
+        info["teacher"] = teacher
+        info.update(hdf5=str(paths["hdf5"]), reference_path=paths.get("references"),
+                    reference_source="ours" if paths.get("references") else "d4rl")
+    qdata = d4rl.qlearning_dataset(raw, max_episode_steps=spec.horizon)
+    qdata = {k: v for k, v in qdata.items() if isinstance(v, np.ndarray)}
+    qdata["dones_float"] = d4rl.dones_float(qdata)
+    return TaskData(spec, source, qdata, labels, int(qdata["observations"].shape[-1]),
+                    int(qdata["actions"].shape[-1]), info)
+
+
+def select_queries(cfg: Table1Config, data: TaskData):
+    """(train, held-out) labels: PT's 'last K' rule, the same pairs for every model and seed."""
+    from prefmmt_jax.data.labels import select_queries as select
+    return select(data.labels, num_query=min(cfg.num_query, len(data.labels)), rule=QUERY_RULE)
+
+
+def _query_len(cfg: Table1Config, data: TaskData) -> int:
+    return int(cfg.query_len or data.labels.query_len)
+
+
+def _pairs(cfg, data, labels):
+    from prefmmt_jax.data.queries import make_pair_batch
+    return make_pair_batch(data.dataset, labels, _query_len(cfg, data), on_cross="ignore",
+                           dones=data.dataset["dones_float"])
+
+
+# ----------------------------------------------------------------------------- reward models
+def train_reward(cfg: Table1Config, data: TaskData, queries, method: str, seeds: Sequence[int],
+                 ckpt_dirs: Sequence[pathlib.Path]) -> None:
+    """Train ``method`` for all ``seeds`` in one vmapped program; save each seed's best params."""
+    from prefmmt_jax import models, training
+
+    train_labels, held_labels = queries
+    query_len = _query_len(cfg, data)
+    model_cfg = models.get_config(method, preset=cfg.model_preset)
+    train_cfg = training.default_train_config(
+        method, n_epochs=cfg.reward_epochs, batch_size=cfg.reward_batch_size, query_len=query_len,
+        num_query=len(train_labels), eval_every=max(1, min(5, cfg.reward_epochs)))
+    hparams = training.default_hparams(method)
+    train_pairs = _pairs(cfg, data, train_labels)
+    held_pairs = _pairs(cfg, data, held_labels) if len(held_labels) else None
+    result = training.fit_many_seeds(model_cfg, train_cfg, hparams, train_pairs, held_pairs,
+                                     seeds=tuple(int(s) for s in seeds), progress=True)
+    for i, (seed, path) in enumerate(zip(seeds, ckpt_dirs)):
+        params = jax.tree_util.tree_map(lambda x: np.asarray(x[i]), result.best_params)
+        info = {"task": data.spec.name, "method": method, "seed": int(seed), "source": data.source,
+                "best_epoch": int(np.asarray(result.best_epoch)[i]),
+                "best_loss": float(np.asarray(result.best_loss)[i]),
+                "n_train_pairs": len(train_labels), "n_heldout_pairs": len(held_labels)}
+        training.save_reward_model(str(path), model_cfg, params, data.obs_dim, data.act_dim,
+                                   query_len=query_len, info=info)
+
+
+def checkpoint_ready(path: pathlib.Path) -> bool:
+    return (pathlib.Path(path) / "meta.json").is_file()
+
+
+def relabel(cfg: Table1Config, data: TaskData, method: str, ckpt_dirs) -> np.ndarray:
+    """PT's windowed relabel (MR: per transition) + PT's normalisation, one row per checkpoint."""
+    from prefmmt_jax.rl.relabel import relabel_and_normalize
+    from prefmmt_jax.training import load_reward_model
+
+    rows = []
+    for path in ckpt_dirs:
+        model = load_reward_model(str(path))
+        rows.append(relabel_and_normalize(data.dataset, model, data.spec.name, seq_len=cfg.seq_len,
+                                          mr=(method == "MR"), chunk_size=cfg.relabel_batch_size))
+    return np.stack(rows).astype(np.float32)
+
+
+def oracle_rewards(cfg: Table1Config, data: TaskData) -> np.ndarray:
+    """The task reward with IQL's own normalisation (pt_contract.md §5.2)."""
+    from prefmmt_jax.rl.relabel import relabel_and_normalize
+    return np.asarray(relabel_and_normalize(data.dataset, None, data.spec.name), np.float32)
+
+
+# ----------------------------------------------------------------------------- evaluation
+class RunEvaluator:
+    """Scores for a stacked batch of policies: vmapped over runs x episodes for MJX tasks, one
+    batched MetaWorld env reused for every run."""
+
+    def __init__(self, cfg: Table1Config, data: TaskData, policy_fn, n_episodes: int):
+        from prefmmt_jax.envs.registry import task_kind
+        self.task = data.spec.name
+        self.kind = task_kind(self.task)
+        self.policy_fn = policy_fn
+        self.n_episodes = int(n_episodes)
+        self.max_steps = cfg.eval_max_steps
+        self.source = data.info.get("reference_source", "d4rl")
+        self.reference_path = data.info.get("reference_path")
+        self._vmapped = None
+        self._batch = None
+
+    def _score(self, returns, success):
+        from prefmmt_jax.envs import reference_scores
+        if self.kind == "metaworld" or self.task.startswith("antmaze"):
+            if success is not None:
+                return 100.0 * float(np.mean(success))
+        return float(np.mean(reference_scores.normalized_score(self.task, returns, self.source,
+                                                                self.reference_path)))
+
+    def __call__(self, params_stacked, keys) -> tuple[list[float], list[dict]]:
+        n_runs = int(keys.shape[0])
+        if self.kind == "mjx":
+            from prefmmt_jax.envs import evaluation
+            if self._vmapped is None:
+                env = evaluation._cached_env(evaluation.canonical_task(self.task), {})
+                steps = int(self.max_steps or env.episode_length)
+                rollout = evaluation.mjx_rollout_fn(env, self.policy_fn, self.n_episodes, steps)
+                self._vmapped = jax.jit(jax.vmap(rollout))
+            returns, lengths, success = jax.device_get(self._vmapped(params_stacked, keys))
+            scores, extras = [], []
+            for r in range(n_runs):
+                succ = None if success is None else np.asarray(success[r], np.float64)
+                scores.append(self._score(np.asarray(returns[r], np.float64), succ))
+                extras.append({"mean_return": float(np.mean(returns[r])),
+                               "mean_length": float(np.mean(lengths[r])),
+                               "success_rate": None if succ is None else float(np.mean(succ))})
+            return scores, extras
+        # MetaWorld: one batch of n_runs x n_episodes CPU envs, one vmapped policy call per step
+        from prefmmt_jax.envs.metaworld import MetaWorldBatch
+        n_env = n_runs * self.n_episodes
+        if self._batch is None or self._batch.n_envs != n_env:
+            if self._batch is not None:
+                self._batch.close()
+            self._batch = MetaWorldBatch(self.task, n_env)
+            self._act = jax.jit(jax.vmap(self.policy_fn))
+        n_ep = self.n_episodes
+
+        def act(obs):
+            obs = jnp.asarray(obs, jnp.float32).reshape(n_runs, n_ep, -1)
+            return np.asarray(self._act(params_stacked, obs)).reshape(n_env, -1)
+
+        seed = int(jax.random.randint(keys[0], (), 0, 2 ** 31 - 1))
+        out = self._batch.rollout(act, seed=seed, max_steps=self.max_steps)
+        returns = out.returns.reshape(n_runs, n_ep)
+        success = out.success.reshape(n_runs, n_ep)
+        lengths = out.lengths.reshape(n_runs, n_ep)
+        scores = [100.0 * float(np.mean(success[r])) for r in range(n_runs)]
+        extras = [{"mean_return": float(np.mean(returns[r])), "mean_length": float(np.mean(lengths[r])),
+                   "success_rate": float(np.mean(success[r]))} for r in range(n_runs)]
+        return scores, extras
+
+    def close(self):
+        if self._batch is not None:
+            self._batch.close()
+            self._batch = None
+
+
+def _run_keys(seeds, tag):
+    return jnp.stack([jax.random.fold_in(jax.random.PRNGKey(int(s)), tag) for s in seeds])
+
+
+def _eval_points(total: int, every: int) -> list[int]:
+    points = list(range(every, total + 1, every))
+    if not points or points[-1] != total:
+        points.append(total)
+    return points
+
+
+# ----------------------------------------------------------------------------- IQL
+def train_iql(cfg: Table1Config, data: TaskData, rewards: np.ndarray, seeds: Sequence[int],
+              names: Sequence[str]) -> list[RunResult]:
+    """All runs of a task in one vmapped IQL program, its run axis sharded over the devices."""
+    from tqdm.auto import tqdm
+
+    from prefmmt_jax.rl import iql, replay
+
+    settings = cfg.iql_settings(data.spec.name)
+    schedule = cfg.eval_schedule(data.spec.name)
+    iql_cfg = iql.IQLConfig(hidden_dims=tuple(cfg.iql_hidden), batch_size=cfg.iql_batch_size,
+                            max_steps=cfg.iql_updates)
+    hparams = iql.IQLHparams(expectile=settings.expectile, temperature=settings.temperature)
+    shared = {k: v for k, v in replay.iql_dataset(data.dataset).items() if k != "rewards"}
+
+    mesh = par.run_mesh()
+    n_dev = par.mesh_size(mesh)
+    states = iql.init_runs(_run_keys(seeds, _IQL_TAG), hparams, iql_cfg, data.obs_dim, data.act_dim)
+    (states, run_rewards), n_real = par.pad_runs((states, jnp.asarray(rewards, jnp.float32)), n_dev)
+    states, run_rewards = par.shard_runs((states, run_rewards), mesh)
+    dataset = dict(par.replicate(shared, mesh), rewards=run_rewards)
+
+    actor = iql.actor_def(iql_cfg, data.act_dim)
+
+    def policy(params, obs):
+        return actor.deterministic(params, obs)
+
+    evaluator = RunEvaluator(cfg, data, policy, schedule.episodes)
+    eval_keys = _run_keys(seeds, _EVAL_TAG)
+    histories = [[] for _ in range(n_real)]
+    extras = [[] for _ in range(n_real)]
+    points = set(_eval_points(cfg.iql_updates, schedule.every))
+    stops = sorted(points | set(range(cfg.iql_chunk, cfg.iql_updates, cfg.iql_chunk)))
+    done = 0
+    with tqdm(total=cfg.iql_updates, desc=f"IQL {data.spec.name} x{n_real} runs", unit="upd",
+              leave=False) as bar:
+        for stop in stops:
+            states, metrics = iql.update_runs(states, dataset, stop - done, per_run_keys=("rewards",))
+            bar.update(stop - done)
+            done = stop
+            if stop in points:
+                actor_params = par.unpad(states.actor.params, n_real)
+                keys = jax.vmap(lambda k: jax.random.fold_in(k, stop))(eval_keys)
+                scores, ext = evaluator(actor_params, keys)
+                for r in range(n_real):
+                    histories[r].append((stop, scores[r]))
+                    extras[r].append(ext[r])
+                bar.set_postfix(mean_score=f"{np.mean(scores):.1f}")
+    evaluator.close()
+    final_metrics = jax.device_get(par.unpad(metrics, n_real))
+    out = []
+    for r in range(n_real):
+        extra = {"final_eval": extras[r][-1], "eval_details": extras[r],
+                 "iql_metrics": {k: float(v[r]) for k, v in final_metrics.items()},
+                 "runs_in_program": n_real, "devices": n_dev, "method": names[r]}
+        out.append(RunResult(histories[r][-1][1], tuple(histories[r]), extra))
+    return out
+
+
+# ----------------------------------------------------------------------------- CPL
+def train_cpl(cfg: Table1Config, data: TaskData, queries, seeds: Sequence[int]) -> list[RunResult]:
+    """CPL on the same preference pairs, vmapped over seeds (sharded like IQL), evaluated like IQL."""
+    from tqdm.auto import tqdm
+
+    from prefmmt_jax.rl import cpl
+
+    train_labels, _ = queries
+    pairs = cpl.pair_dataset(_pairs(cfg, data, train_labels))
+    schedule = cfg.eval_schedule(data.spec.name)
+    cpl_cfg = cpl.CPLConfig(hidden_dims=tuple(cfg.cpl_hidden), batch_size=cfg.cpl_batch_size,
+                            max_steps=cfg.cpl_updates, warmup_steps=min(cfg.cpl_warmup, cfg.cpl_updates))
+    states = cpl.init_runs(_run_keys(seeds, _CPL_TAG), cpl.CPLHparams.cpl(), cpl_cfg, data.obs_dim,
+                           data.act_dim)
+    mesh = par.run_mesh()
+    states, n_real = par.pad_runs(states, par.mesh_size(mesh))
+    states = par.shard_runs(states, mesh)
+    pairs = par.replicate(pairs, mesh)
+    actor = cpl.actor_def(cpl_cfg, data.act_dim)
+
+    def policy(params, obs):
+        return actor.deterministic(params, obs)
+
+    evaluator = RunEvaluator(cfg, data, policy, schedule.episodes)
+    eval_keys = _run_keys(seeds, _EVAL_TAG)
+    histories = [[] for _ in range(n_real)]
+    extras = [[] for _ in range(n_real)]
+    points = set(_eval_points(cfg.cpl_updates, schedule.every))
+    stops = sorted(points | set(range(cfg.iql_chunk, cfg.cpl_updates, cfg.iql_chunk)))
+    done = 0
+    with tqdm(total=cfg.cpl_updates, desc=f"CPL {data.spec.name} x{n_real} runs", unit="upd",
+              leave=False) as bar:
+        for stop in stops:
+            states, metrics = cpl.update_runs(states, pairs, stop - done)
+            bar.update(stop - done)
+            done = stop
+            if stop in points:
+                params = par.unpad(states.actor.params, n_real)
+                keys = jax.vmap(lambda k: jax.random.fold_in(k, stop))(eval_keys)
+                scores, ext = evaluator(params, keys)
+                for r in range(n_real):
+                    histories[r].append((stop, scores[r]))
+                    extras[r].append(ext[r])
+                bar.set_postfix(mean_score=f"{np.mean(scores):.1f}")
+    evaluator.close()
+    final_metrics = jax.device_get(par.unpad(metrics, n_real))
+    return [RunResult(histories[r][-1][1], tuple(histories[r]),
+                      {"final_eval": extras[r][-1], "eval_details": extras[r],
+                       "cpl_metrics": {k: float(v[r]) for k, v in final_metrics.items()},
+                       "runs_in_program": n_real, "devices": par.mesh_size(mesh)})
+            for r in range(n_real)]
+
+
+def real_stages() -> Stages:
+    return Stages(load_task=load_task, select_queries=select_queries, train_reward=train_reward,
+                  checkpoint_ready=checkpoint_ready, relabel=relabel, oracle_rewards=oracle_rewards,
+                  train_iql=train_iql, train_cpl=train_cpl)

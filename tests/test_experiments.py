@@ -1,0 +1,372 @@
+"""Table 1: config, resumable runner, result records, tables and plots."""
+import collections
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.experiments import config as tcfg
+from prefmmt_jax.experiments import render
+from prefmmt_jax.experiments.paper_table1 import PAPER_AVERAGES, PAPER_TABLE1
+from prefmmt_jax.experiments.records import ResultRecord, ResultStore, RunResult, make_record
+from prefmmt_jax.experiments.runner import Stages, TaskData, checkpoint_dir, run_table1
+
+
+# ----------------------------------------------------------------------------- stand-in stages
+class Boom(RuntimeError):
+    pass
+
+
+def counting_stages(fail_on_iql_task=None):
+    """Small numpy stages that record every call; scores are a known function of (method, seed)."""
+    calls = collections.Counter()
+    trained = []
+
+    def load_task(cfg, spec):
+        calls[("load", spec.name)] += 1
+        rng = np.random.default_rng(0)
+        n = 50
+        ds = {"observations": rng.normal(size=(n, 3)), "actions": rng.normal(size=(n, 2)),
+              "rewards": rng.normal(size=n)}
+        return TaskData(spec, cfg.source_for(spec.name), ds, labels=np.arange(200), obs_dim=3, act_dim=2)
+
+    def select_queries(cfg, data):
+        calls[("select", data.spec.name)] += 1
+        return data.labels[-cfg.num_query:]
+
+    def train_reward(cfg, data, queries, method, seeds, dirs):
+        calls[("train_reward", data.spec.name, method)] += 1
+        for s, d in zip(seeds, dirs):
+            trained.append((data.spec.name, method, s))
+            d.mkdir(parents=True, exist_ok=True)
+            (d / "model.json").write_text(json.dumps({"seed": s, "method": method}))
+
+    def checkpoint_ready(d):
+        return (d / "model.json").exists()
+
+    def relabel(cfg, data, method, dirs):
+        calls[("relabel", data.spec.name, method)] += 1
+        seeds = [json.loads((d / "model.json").read_text())["seed"] for d in dirs]
+        return np.stack([np.full(len(data.dataset["rewards"]), s, np.float32) for s in seeds])
+
+    def oracle_rewards(cfg, data):
+        return np.asarray(data.dataset["rewards"], np.float32)
+
+    def score(method, seed):
+        return 10.0 * tcfg.METHODS.index(method) + seed
+
+    def train_iql(cfg, data, rewards, seeds, names):
+        calls[("iql", data.spec.name)] += 1
+        assert rewards.shape == (len(seeds), len(data.dataset["rewards"]))
+        if fail_on_iql_task == data.spec.name and calls[("iql", data.spec.name)] == 1:
+            raise Boom("simulated kill")
+        return [RunResult(score(m, s), ((1, 0.0), (2, score(m, s)))) for m, s in zip(names, seeds)]
+
+    def train_cpl(cfg, data, queries, seeds):
+        calls[("cpl", data.spec.name)] += 1
+        return [RunResult(score("CPL", s), ((1, 0.0), (2, score("CPL", s)))) for s in seeds]
+
+    stages = Stages(load_task, select_queries, train_reward, checkpoint_ready, relabel, oracle_rewards,
+                    train_iql, train_cpl)
+    return stages, calls, trained
+
+
+def small_config(tmp_path, **kw):
+    base = dict(tasks=("hopper-medium-replay", "walker2d-medium-expert", "drawer-open"),
+                seeds=(0, 1), results_dir=str(tmp_path / "results"), preset="quick",
+                data_source="generated")
+    base.update(kw)
+    return tcfg.Table1Config(**base)
+
+
+# ----------------------------------------------------------------------------- runner
+def test_runner_resumes_after_a_kill_without_redoing_finished_runs(tmp_path):
+    cfg = small_config(tmp_path)
+    stages, calls, trained = counting_stages(fail_on_iql_task="walker2d-medium-expert")
+    with pytest.raises(Boom):
+        run_table1(cfg, stages, progress=False, log=lambda *_: None)
+    store = ResultStore(pathlib.Path(cfg.results_dir) / "table1.jsonl")
+    first = store.read()
+    # the first task finished: 8 methods x 2 seeds; nothing of the killed task was recorded
+    assert {(r.task, r.method, r.seed) for r in first} == {
+        ("hopper-medium-replay", m, s) for m in tcfg.METHODS for s in (0, 1)}
+    n_trained_before = len(trained)
+    assert n_trained_before == 2 * 6 * 2          # both tasks' reward models (6 methods x 2 seeds)
+
+    records = run_table1(cfg, stages, progress=False, log=lambda *_: None)
+    assert calls[("load", "hopper-medium-replay")] == 1      # finished task not touched again
+    assert calls[("iql", "hopper-medium-replay")] == 1
+    assert calls[("iql", "walker2d-medium-expert")] == 2      # the killed program reran
+    assert len(trained) == n_trained_before + 6 * 2           # only drawer-open trained anew:
+    assert {t for t, _, _ in trained[n_trained_before:]} == {"drawer-open"}   # walker's were cached
+    assert len(records) == 3 * 8 * 2
+    lines = (pathlib.Path(cfg.results_dir) / "table1.jsonl").read_text().splitlines()
+    assert len(lines) == 48 and all(json.loads(l) for l in lines)
+    keys = [(r.task, r.method, r.seed) for r in store.read()]
+    assert len(keys) == len(set(keys))
+    # scores are the stages' own numbers, attached to the right run
+    for r in records:
+        assert r.score == 10.0 * tcfg.METHODS.index(r.method) + r.seed
+        assert r.source == "generated" and r.preset == "quick"
+
+    # a third call has nothing to do
+    before = dict(calls)
+    run_table1(cfg, stages, progress=False, log=lambda *_: None)
+    assert dict(calls) == before
+    for ext in ("md", "csv", "tex"):
+        assert (pathlib.Path(cfg.results_dir) / f"table1.{ext}").stat().st_size > 0
+    assert (pathlib.Path(cfg.results_dir) / "curves_drawer-open.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_runner_reruns_records_made_under_other_settings(tmp_path):
+    cfg = small_config(tmp_path, tasks=("hopper-medium-replay",), methods=("IQL", "PT"), seeds=(0,))
+    stages, calls, trained = counting_stages()
+    run_table1(cfg, stages, progress=False, write_outputs=False, log=lambda *_: None)
+    bigger = cfg.replace(iql_updates=cfg.iql_updates * 2)
+    run_table1(bigger, stages, progress=False, write_outputs=False, log=lambda *_: None)
+    assert calls[("iql", "hopper-medium-replay")] == 2
+    assert len(trained) == 1          # the reward checkpoint does not depend on IQL's length
+    recs = ResultStore(pathlib.Path(cfg.results_dir) / "table1.jsonl").read()
+    assert len(recs) == 2 and all(r.fingerprint["iql_updates"] == bigger.iql_updates for r in recs)
+    # checkpoints are per (task, method, seed) under a folder named by the reward settings
+    d = checkpoint_dir(cfg, "hopper-medium-replay", "PT", 0)
+    assert (d / "model.json").exists() and d.parts[-3:] == ("hopper-medium-replay", "PT", "seed0")
+    assert checkpoint_dir(cfg.replace(reward_epochs=7), "hopper-medium-replay", "PT", 0) != d
+
+
+# ----------------------------------------------------------------------------- records
+def test_records_round_trip_and_torn_last_line(tmp_path):
+    store = ResultStore(tmp_path / "r.jsonl")
+    rec = make_record("drawer-open", "PrefMMT", 3, "full", "generated",
+                      RunResult(81.5, ((5000, 10.0), (10000, 81.5)), {"success": np.float32(0.8)}),
+                      {"iql_updates": 10}, wall_s=1.5)
+    store.add(rec)
+    store.add(make_record("drawer-open", "PT", 3, "full", "generated", RunResult(1.0, ())))
+    back = store.read()
+    assert back[0] == rec and back[0].extra["success"] == pytest.approx(0.8)
+    assert store.is_done("drawer-open", "PrefMMT", 3, "full", {"iql_updates": 10})
+    assert not store.is_done("drawer-open", "PrefMMT", 3, "full", {"iql_updates": 11})
+    assert not store.is_done("drawer-open", "PrefMMT", 4, "full")
+    # replacing a record of the same key keeps one line
+    store.add(make_record("drawer-open", "PT", 3, "full", "generated", RunResult(2.0, ())))
+    assert [r.score for r in store.read()] == [81.5, 2.0]
+    # a torn last line (a foreign append) is ignored with a warning, damage elsewhere is an error
+    with open(store.path, "a") as fh:
+        fh.write('{"task": "drawer-open", "meth')
+    with pytest.warns(UserWarning, match="torn last line"):
+        assert len(store.read()) == 2
+    text = store.path.read_text().splitlines()
+    store.path.write_text("\n".join([text[0], "garbage", text[1]]) + "\n")
+    with pytest.raises(PrefMMTInputError, match="line 2"):
+        store.read()
+    store.path.write_text(json.dumps({"task": "x"}) + "\n")
+    with pytest.raises(PrefMMTInputError, match="lacks"):
+        store.read()
+
+
+# ----------------------------------------------------------------------------- table
+def _rec(task, method, seed, score):
+    return make_record(task, method, seed, "quick", "generated", RunResult(score, ((1, score),)))
+
+
+def test_table_renders_with_paper_numbers_domain_averages_and_best_marks():
+    recs = []
+    # hand-made scores: gym tasks hopper-mr and walker-me, 2 seeds; one MetaWorld task
+    gym = {"hopper-medium-replay": {"IQL": (100, 100), "MR": (10, 20), "PT": (30, 50), "PrefMMT": (40, 44)},
+           "walker2d-medium-expert": {"IQL": (0, 0), "MR": (70, 90), "PT": (1, 3), "PrefMMT": (60, 60)}}
+    for task, cells in gym.items():
+        for m, (a, b) in cells.items():
+            recs += [_rec(task, m, 0, a), _rec(task, m, 1, b)]
+    recs += [_rec("drawer-open", "CPL", 0, 12.0)]
+    tasks = ("hopper-medium-replay", "walker2d-medium-expert", "drawer-open")
+    rows = render.build_rows(recs, tasks)
+    by = {r.name: r for r in rows}
+    assert [r.name for r in rows] == ["hopper-medium-replay", "walker2d-medium-expert", "gym",
+                                      "drawer-open", "metaworld"]
+    h = by["hopper-medium-replay"]
+    assert h.cells["MR"].mean == 15 and h.cells["MR"].std == 5 and h.cells["MR"].n == 2
+    assert h.best == ("PrefMMT",)               # 42 beats 40; oracle IQL (100) excluded
+    assert by["walker2d-medium-expert"].best == ("MR",)
+    avg = by["gym"]
+    # mean of task means and mean of task stds, as in the paper
+    assert avg.cells["PT"].mean == pytest.approx((40 + 2) / 2) and avg.cells["PT"].std == pytest.approx((10 + 1) / 2)
+    assert avg.cells["MR"].mean == pytest.approx((15 + 80) / 2) and avg.cells["MR"].std == pytest.approx(7.5)
+    assert avg.cells["PrefMMT"].mean == pytest.approx(51.0) and avg.best == ("PrefMMT",)  # 51 > 47.5
+    # a partial domain: the paper's average over the same 2 tasks (84.40, 113.00; 2.45, 0.57)
+    assert avg.paper["PrefMMT"] == pytest.approx(((84.40 + 113.00) / 2, (2.45 + 0.57) / 2))
+    assert by["metaworld"].cells["CPL"].mean == 12.0 and by["metaworld"].best == ("CPL",)
+    # ties: every tied method is marked
+    tied = render.build_rows([_rec("drawer-open", m, 0, 7.0) for m in ("IQL", "MR", "PT")] +
+                             [_rec("drawer-open", "CPL", 0, 3.0)], ["drawer-open"])
+    assert tied[0].best == ("MR", "PT")
+    all_zero = render.build_rows([_rec("drawer-open", m, 0, 0.0) for m in ("MR", "PT", "CPL")], ["drawer-open"])
+    zero_line = [l for l in render.render_markdown(all_zero).splitlines() if l.startswith("| drawer-open")][0]
+    assert all_zero[0].best == () and "**" not in zero_line
+
+    md = render.render_markdown(rows)
+    head = [l for l in md.splitlines() if l.startswith("| task")][0]
+    for col in ("IQL (task reward)", "MR", "PrefLSTM", "PT", "CPL", "PrefIntra", "PrefInter", "PrefMMT"):
+        assert f" {col} |" in head
+    hop_line = [l for l in md.splitlines() if l.startswith("| hopper-medium-replay")][0]
+    assert "**42.00 ± 2.00** (84.40 ± 2.45)" in hop_line          # ours bold, paper beside
+    assert "100.00 ± 0.00 (58.25 ± 17.35)" in hop_line
+    assert "– (51.12 ± 8.23)" in hop_line                          # no run of ours: paper still shown
+    assert "Data source per task" in md and "hopper-medium-replay: generated" in md
+    csv_text = render.render_csv(rows)
+    header = csv_text.splitlines()[0].split(",")
+    for m in tcfg.METHODS:
+        assert {f"{m}_mean", f"{m}_std", f"{m}_paper_mean", f"{m}_paper_std"} <= set(header)
+    hop_csv = dict(zip(header, [l for l in csv_text.splitlines() if l.startswith("hopper-medium-replay")][0].split(",")))
+    assert hop_csv["PrefMMT_mean"] == "42.0000" and hop_csv["PrefMMT_paper_mean"] == "84.40"
+    assert hop_csv["best_preference_method"] == "PrefMMT"
+    tex = render.render_tex(rows)
+    assert r"\textbf{42.00 $\pm$ 2.00} (84.40 $\pm$ 2.45)" in tex and r"\end{tabular}" in tex
+
+
+def test_full_domain_average_shows_paper_average_and_paper_data_is_consistent():
+    # the paper's averages are the mean of its four task means (to rounding)
+    for domain, tasks in (("gym", tcfg.TASKS[:4]), ("antmaze", tcfg.TASKS[4:8]), ("metaworld", tcfg.TASKS[8:])):
+        for m in tcfg.METHODS:
+            mean = np.mean([PAPER_TABLE1[t][m][0] for t in tasks])
+            assert abs(mean - PAPER_AVERAGES[domain][m][0]) < 0.02, (domain, m)
+    recs = [_rec(t, "PrefMMT", 0, 1.0) for t in tcfg.TASKS[:4]]
+    rows = render.build_rows(recs, tcfg.TASKS[:4])
+    assert rows[-1].paper["PrefMMT"] == (88.26, 2.36)
+    assert "(88.26 ± 2.36)" in render.render_markdown(rows)
+    assert PAPER_TABLE1["hopper-medium-replay"]["PrefMMT"] == (84.40, 2.45)
+
+
+# ----------------------------------------------------------------------------- config
+def test_config_selection_and_sources(monkeypatch):
+    assert tcfg.task_spec("hopper-medium-replay-v2").name == "hopper-medium-replay"
+    assert tcfg.task_spec("metaworld_sweep-into-v2").domain == "metaworld"
+    with pytest.raises(PrefMMTInputError, match="unknown task 'hopper-random'"):
+        tcfg.task_spec("hopper-random")
+    with pytest.raises(PrefMMTInputError, match="methods"):
+        tcfg.Table1Config(methods=("IQL", "SAC"))
+    with pytest.raises(PrefMMTInputError, match="seeds"):
+        tcfg.Table1Config(seeds=(1, 1))
+    assert tcfg.parse_list(" 0, 2,4 ", int) == (0, 2, 4) and tcfg.parse_list("") is None
+    cfg = tcfg.Table1Config(d4rl_dir="/d", labels_dir="/l")
+    assert cfg.source_for("hopper-medium-replay") == "pt_d4rl"
+    assert cfg.source_for("drawer-open") == "generated"          # MetaWorld labels are not public
+    assert tcfg.Table1Config().source_for("hopper-medium-replay") == "generated"
+    with pytest.raises(PrefMMTInputError, match="d4rl_dir"):
+        tcfg.Table1Config(data_source="pt_d4rl").source_for("hopper-medium-replay")
+    quick = tcfg.preset_config("quick")
+    assert set(quick.methods) == set(tcfg.METHODS) and quick.num_query == 100
+    assert "drawer-open" in quick.tasks and "hopper-medium-replay" in quick.tasks
+    full = tcfg.preset_config("full")
+    assert full.iql_updates == 1_000_000 and full.reward_epochs == 10_000 and len(full.tasks) == 12
+    assert full.eval_schedule("antmaze-large-play") == tcfg.EvalSchedule(100_000, 100)
+    assert full.eval_schedule("hopper-medium-replay") == tcfg.EvalSchedule(5_000, 10)
+    assert full.iql_settings("antmaze-medium-play") == tcfg.IQLSettings(0.9, 10.0)
+
+
+def test_cli_arguments_select_a_sub_table(monkeypatch, tmp_path):
+    from prefmmt_jax.experiments import cli
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "d4rl"))
+    args = cli.build_parser().parse_args(["--quick", "--seeds", "0,1", "--tasks", "hopper-medium-replay-v2,drawer-open",
+                                          "--methods", "IQL,PrefMMT", "--results_dir", str(tmp_path)])
+    cfg = cli.config_from_args(args)
+    assert cfg.preset == "quick" and cfg.seeds == (0, 1) and cfg.methods == ("IQL", "PrefMMT")
+    assert cfg.tasks == ("hopper-medium-replay", "drawer-open") and cfg.d4rl_dir == str(tmp_path / "d4rl")
+    assert cfg.source_for("hopper-medium-replay") == "generated"      # quick: generated unless asked
+    full = cli.config_from_args(cli.build_parser().parse_args(["--labels_dir", "L", "--trust_pickle"]))
+    assert full.preset == "full" and full.source_for("hopper-medium-replay") == "pt_d4rl" and full.trust_pickle
+    with pytest.raises(PrefMMTInputError, match="unknown method"):
+        cli.config_from_args(cli.build_parser().parse_args(["--methods", "IQL,DPO"]))
+    # --render_only rebuilds the tables from the records, training nothing
+    store = ResultStore(tmp_path / "table1.jsonl")
+    store.add(make_record("drawer-open", "PrefMMT", 0, "quick", "generated", RunResult(5.0, ((1, 5.0),)),
+                          cfg.fingerprint("drawer-open")))
+    assert cli.main(["--quick", "--tasks", "drawer-open", "--results_dir", str(tmp_path), "--render_only"]) == 0
+    assert "**5.00 ± 0.00** (81.21 ± 3.56)" in (tmp_path / "table1.md").read_text()
+
+
+# ----------------------------------------------------------------------------- real components
+def _synthetic_metaworld_task(cfg, spec):
+    """A tiny drawer-open-shaped dataset (obs 39, act 4) + scripted labels, built in memory."""
+    from prefmmt_jax.data import d4rl
+    from prefmmt_jax.data.labels import PreferenceLabels
+    from prefmmt_jax.data.teacher import scripted_labels
+
+    rng = np.random.default_rng(0)
+    n_ep, ep_len, q = 8, 40, 10
+    n = n_ep * ep_len
+    actions = np.clip(rng.normal(size=(n, 4)), -1, 1).astype(np.float32)
+    obs = np.cumsum(rng.normal(scale=0.05, size=(n, 39)), axis=0).astype(np.float32)
+    rewards = (actions[:, 0] > 0).astype(np.float32)        # the task reward prefers action[0] > 0
+    timeouts = np.zeros(n, bool)
+    timeouts[ep_len - 1::ep_len] = True
+    raw = {"observations": obs, "actions": actions, "rewards": rewards,
+           "terminals": np.zeros(n, bool), "timeouts": timeouts}
+    qdata = d4rl.qlearning_dataset(raw, max_episode_steps=ep_len)
+    qdata["dones_float"] = d4rl.dones_float(qdata)
+    ep, pos = d4rl.trajectory_ids(qdata["dones_float"])
+    ok = np.flatnonzero((pos + q) <= np.bincount(ep)[ep])      # segments inside one episode
+    idx1, idx2 = rng.choice(ok, 40), rng.choice(ok, 40)
+    labels = PreferenceLabels(idx1, idx2, scripted_labels(qdata["rewards"], idx1, idx2, q), query_len=q)
+    return TaskData(spec, "generated", qdata, labels, 39, 4, {"reference_source": "d4rl"})
+
+
+def test_quick_like_run_with_real_components(tmp_path):
+    """Real reward training, relabelling, vmapped IQL + CPL and MetaWorld evaluation, at toy sizes."""
+    from prefmmt_jax.experiments import stages as real
+
+    cfg = tcfg.Table1Config(
+        tasks=("drawer-open",), methods=("IQL", "MR", "PrefMMT", "CPL"), seeds=(0, 1), preset="quick",
+        num_query=20, model_preset="tiny", reward_epochs=2, reward_batch_size=8, seq_len=4,
+        iql_updates=20, iql_batch_size=16, iql_hidden=(16, 16), iql_chunk=10,
+        cpl_updates=20, cpl_batch_size=4, cpl_hidden=(16, 16), cpl_warmup=5,
+        eval_metaworld=tcfg.EvalSchedule(10, 1), eval_max_steps=15, data_source="generated",
+        results_dir=str(tmp_path / "results"))
+    calls = collections.Counter()
+
+    def counted(name, fn):
+        def wrapper(*a, **k):
+            calls[name] += 1
+            return fn(*a, **k)
+        return wrapper
+
+    base = real.real_stages()
+    stages = Stages(load_task=counted("load", _synthetic_metaworld_task), select_queries=base.select_queries,
+                    train_reward=counted("train_reward", base.train_reward),
+                    checkpoint_ready=base.checkpoint_ready, relabel=counted("relabel", base.relabel),
+                    oracle_rewards=base.oracle_rewards, train_iql=counted("iql", base.train_iql),
+                    train_cpl=counted("cpl", base.train_cpl))
+    records = run_table1(cfg, stages, progress=False, log=lambda *_: None)
+    assert sorted((r.method, r.seed) for r in records) == sorted(
+        (m, s) for m in ("IQL", "MR", "PrefMMT", "CPL") for s in (0, 1))
+    assert calls == {"load": 1, "train_reward": 2, "relabel": 2, "iql": 1, "cpl": 1}
+    for r in records:
+        assert [s for s, _ in r.history] == [10, 20]
+        assert 0.0 <= r.score <= 100.0 and r.score == r.history[-1][1]
+        assert r.extra["final_eval"]["mean_length"] == 15
+    iql_runs = [r for r in records if r.method != "CPL"]
+    assert {r.extra["runs_in_program"] for r in iql_runs} == {6}      # oracle + 2 models x 2 seeds
+    for m in ("MR", "PrefMMT"):
+        for s in (0, 1):
+            assert (checkpoint_dir(cfg, "drawer-open", m, s) / "meta.json").is_file()
+    # the two seeds of a reward model are different models (different relabelled rewards)
+    data = _synthetic_metaworld_task(cfg, tcfg.task_spec("drawer-open"))
+    dirs = [checkpoint_dir(cfg, "drawer-open", "PrefMMT", s) for s in (0, 1)]
+    rew = base.relabel(cfg, data, "PrefMMT", dirs)
+    assert rew.shape == (2, len(data.dataset["rewards"])) and np.all(np.isfinite(rew))
+    assert np.abs(rew[0] - rew[1]).max() > 1e-4
+    # same config again: nothing to do
+    run_table1(cfg, stages, progress=False, log=lambda *_: None)
+    assert calls["iql"] == 1 and calls["train_reward"] == 2
+    assert (tmp_path / "results" / "table1.md").is_file()
+
+
+def test_d4rl_file_names_are_found_and_a_missing_one_is_named(tmp_path):
+    from prefmmt_jax.experiments.stages import d4rl_file
+    (tmp_path / "hopper_medium_replay-v2.hdf5").write_bytes(b"")
+    (tmp_path / "Ant_maze_hardest-maze_noisy_multistart_True_multigoal_True_sparse_fixed.hdf5").write_bytes(b"")
+    assert d4rl_file(str(tmp_path), "hopper-medium-replay-v2").name == "hopper_medium_replay-v2.hdf5"
+    assert d4rl_file(str(tmp_path), "antmaze-large-diverse-v2").name.startswith("Ant_maze_hardest")
+    with pytest.raises(PrefMMTInputError, match="walker2d-medium-expert-v2.hdf5"):
+        d4rl_file(str(tmp_path), "walker2d-medium-expert-v2")
