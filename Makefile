@@ -7,7 +7,7 @@ METHODS ?=
 PRESET ?= tiny
 PT_LABELS_URL ?= https://github.com/csmile-1006/PreferenceTransformer/archive/f71647bb075c8287e2f26aded78aa8f1ac176eb5.tar.gz
 
-.PHONY: install test reproduce-table1 datasets datasets-tiny fetch-labels bench
+.PHONY: install test reproduce-table1 datasets datasets-tiny fetch-labels bench bench-quick
 
 install:
 	$(PYTHON) -m pip install -c constraints/cpu.txt -e ".[test,envs]"
@@ -18,7 +18,8 @@ test:
 # Table 1 of the paper. QUICK=1: the small CPU preset on the embedded default data.
 reproduce-table1:
 	$(PYTHON) -m prefmmt_jax.experiments.cli $(if $(filter 1,$(QUICK)),--quick) \
-	  $(if $(SEEDS),--seeds $(SEEDS)) $(if $(TASKS),--tasks $(TASKS)) $(if $(METHODS),--methods $(METHODS))
+	  $(if $(SEEDS),--seeds $(SEEDS)) $(if $(TASKS),--tasks $(TASKS)) $(if $(METHODS),--methods $(METHODS)) \
+	  $(if $(D4RL_DIR),--d4rl_dir $(D4RL_DIR)) $(if $(LABELS_DIR),--labels_dir $(LABELS_DIR) --trust_pickle)
 
 datasets:
 	$(PYTHON) -m prefmmt_jax.generate.cli --preset $(PRESET)
@@ -29,3 +30,12 @@ datasets-tiny:
 # PT's human labels (MIT) on a machine with internet, into human_labels/pt/.
 fetch-labels:
 	$(PYTHON) -m human_labels.fetch --url $(PT_LABELS_URL) --out human_labels/pt
+
+# GPU benchmarks (run on a GPU machine; numbers go to BENCHMARKS.md with card, command and date).
+BENCHES = bench_reward_training bench_iql bench_mjx_envs bench_antmaze bench_sac bench_datasets bench_sharding
+bench:
+	for b in $(BENCHES); do $(PYTHON) experiments/$$b.py || exit 1; done
+
+# The same scripts at toy sizes on the CPU (a smoke run, not a measurement).
+bench-quick:
+	for b in $(BENCHES); do $(PYTHON) experiments/$$b.py --quick || exit 1; done
