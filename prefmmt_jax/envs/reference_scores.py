@@ -18,11 +18,11 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import tempfile
 from typing import Dict, Optional, Tuple, Union
 
 import numpy as np
 
+from prefmmt_jax.data.atomic import atomic_write_bytes
 from prefmmt_jax.errors import PrefMMTInputError
 
 # d4rl/infos.py: v2 gym-MuJoCo entries inherit the `<env>-random-v0` values.
@@ -102,11 +102,7 @@ def write_our_references(table: Dict[str, Dict[str, float]],
     file = _references_path(path)
     current = load_our_references(file) if merge else {}
     current.update({reference_family(k): dict(v) for k, v in table.items()})
-    file.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=file.parent, prefix=file.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(current, f, indent=2, sort_keys=True)
-    os.replace(tmp, file)
+    atomic_write_bytes(file, (json.dumps(current, indent=2, sort_keys=True) + "\n").encode())
     load_our_references(file)   # validates what was written
     return file
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.experiments.paper_table1 import METHODS as PAPER_METHODS

@@ -7,7 +7,8 @@ import pathlib
 import numpy as np
 
 from prefmmt_jax.experiments.config import METHODS, task_spec
-from prefmmt_jax.experiments.records import ResultRecord, atomic_write_bytes
+from prefmmt_jax.data.atomic import atomic_write_bytes
+from prefmmt_jax.experiments.records import ResultRecord
 
 
 def curves(records: list[ResultRecord], task: str) -> dict:

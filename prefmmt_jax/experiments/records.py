@@ -8,12 +8,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import pathlib
-import tempfile
 import warnings
 from dataclasses import asdict, dataclass, field
 
+from prefmmt_jax.data.atomic import atomic_write_bytes
 from prefmmt_jax.errors import PrefMMTInputError
 
 RECORD_VERSION = 1
@@ -92,35 +91,7 @@ def make_record(task, method, seed, preset, source, result: RunResult, fingerpri
 
 
 def atomic_write_text(path: pathlib.Path, text: str) -> None:
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_bytes(path: pathlib.Path, data: bytes) -> None:
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 class ResultStore:

@@ -8,7 +8,6 @@ rollouts vmapped over runs x episodes (MJX) or one batched MetaWorld env per run
 """
 from __future__ import annotations
 
-import os
 import pathlib
 from typing import Sequence
 
@@ -232,12 +231,9 @@ def _eval_points(total: int, every: int) -> list[int]:
 def train_iql(cfg: Table1Config, data: TaskData, rewards: np.ndarray, seeds: Sequence[int],
               names: Sequence[str]) -> list[RunResult]:
     """All runs of a task in one vmapped IQL program, its run axis sharded over the devices."""
-    from tqdm.auto import tqdm
-
     from prefmmt_jax.rl import iql, replay
 
     settings = cfg.iql_settings(data.spec.name)
-    schedule = cfg.eval_schedule(data.spec.name)
     iql_cfg = iql.IQLConfig(hidden_dims=tuple(cfg.iql_hidden), batch_size=cfg.iql_batch_size,
                             max_steps=cfg.iql_updates)
     hparams = iql.IQLHparams(expectile=settings.expectile, temperature=settings.temperature)
@@ -251,32 +247,9 @@ def train_iql(cfg: Table1Config, data: TaskData, rewards: np.ndarray, seeds: Seq
     dataset = dict(par.replicate(shared, mesh), rewards=run_rewards)
 
     actor = iql.actor_def(iql_cfg, data.act_dim)
-
-    def policy(params, obs):
-        return actor.deterministic(params, obs)
-
-    evaluator = RunEvaluator(cfg, data, policy, schedule.episodes)
-    eval_keys = _run_keys(seeds, _EVAL_TAG)
-    histories = [[] for _ in range(n_real)]
-    extras = [[] for _ in range(n_real)]
-    points = set(_eval_points(cfg.iql_updates, schedule.every))
-    stops = sorted(points | set(range(cfg.iql_chunk, cfg.iql_updates, cfg.iql_chunk)))
-    done = 0
-    with tqdm(total=cfg.iql_updates, desc=f"IQL {data.spec.name} x{n_real} runs", unit="upd",
-              leave=False) as bar:
-        for stop in stops:
-            states, metrics = iql.update_runs(states, dataset, stop - done, per_run_keys=("rewards",))
-            bar.update(stop - done)
-            done = stop
-            if stop in points:
-                actor_params = par.unpad(states.actor.params, n_real)
-                keys = jax.vmap(lambda k: jax.random.fold_in(k, stop))(eval_keys)
-                scores, ext = evaluator(actor_params, keys)
-                for r in range(n_real):
-                    histories[r].append((stop, scores[r]))
-                    extras[r].append(ext[r])
-                bar.set_postfix(mean_score=f"{np.mean(scores):.1f}")
-    evaluator.close()
+    histories, extras, metrics = _train_and_evaluate(
+        cfg, data, actor, lambda st, n: iql.update_runs(st, dataset, n, per_run_keys=("rewards",)),
+        states, cfg.iql_updates, seeds, n_real, f"IQL {data.spec.name} x{n_real} runs")
     final_metrics = jax.device_get(par.unpad(metrics, n_real))
     out = []
     for r in range(n_real):
@@ -287,40 +260,27 @@ def train_iql(cfg: Table1Config, data: TaskData, rewards: np.ndarray, seeds: Seq
     return out
 
 
-# ----------------------------------------------------------------------------- CPL
-def train_cpl(cfg: Table1Config, data: TaskData, queries, seeds: Sequence[int]) -> list[RunResult]:
-    """CPL on the same preference pairs, vmapped over seeds (sharded like IQL), evaluated like IQL."""
+def _train_and_evaluate(cfg: Table1Config, data: TaskData, actor, update, states, total: int,
+                        seeds: Sequence[int], n_real: int, desc: str):
+    """Run `update(states, n)` in chunks up to `total` updates, evaluating every run's deterministic
+    policy at the task's evaluation points. Returns per-run histories [(step, score)], per-run
+    evaluation details and the metrics of the last chunk (still padded)."""
     from tqdm.auto import tqdm
-
-    from prefmmt_jax.rl import cpl
-
-    train_labels, _ = queries
-    pairs = cpl.pair_dataset(_pairs(cfg, data, train_labels))
-    schedule = cfg.eval_schedule(data.spec.name)
-    cpl_cfg = cpl.CPLConfig(hidden_dims=tuple(cfg.cpl_hidden), batch_size=cfg.cpl_batch_size,
-                            max_steps=cfg.cpl_updates, warmup_steps=min(cfg.cpl_warmup, cfg.cpl_updates))
-    states = cpl.init_runs(_run_keys(seeds, _CPL_TAG), cpl.CPLHparams.cpl(), cpl_cfg, data.obs_dim,
-                           data.act_dim)
-    mesh = par.run_mesh()
-    states, n_real = par.pad_runs(states, par.mesh_size(mesh))
-    states = par.shard_runs(states, mesh)
-    pairs = par.replicate(pairs, mesh)
-    actor = cpl.actor_def(cpl_cfg, data.act_dim)
 
     def policy(params, obs):
         return actor.deterministic(params, obs)
 
+    schedule = cfg.eval_schedule(data.spec.name)
     evaluator = RunEvaluator(cfg, data, policy, schedule.episodes)
     eval_keys = _run_keys(seeds, _EVAL_TAG)
     histories = [[] for _ in range(n_real)]
     extras = [[] for _ in range(n_real)]
-    points = set(_eval_points(cfg.cpl_updates, schedule.every))
-    stops = sorted(points | set(range(cfg.iql_chunk, cfg.cpl_updates, cfg.iql_chunk)))
-    done = 0
-    with tqdm(total=cfg.cpl_updates, desc=f"CPL {data.spec.name} x{n_real} runs", unit="upd",
-              leave=False) as bar:
+    points = set(_eval_points(total, schedule.every))
+    stops = sorted(points | set(range(cfg.iql_chunk, total, cfg.iql_chunk)))
+    done, metrics = 0, None
+    with tqdm(total=total, desc=desc, unit="upd", leave=False) as bar:
         for stop in stops:
-            states, metrics = cpl.update_runs(states, pairs, stop - done)
+            states, metrics = update(states, stop - done)
             bar.update(stop - done)
             done = stop
             if stop in points:
@@ -332,6 +292,28 @@ def train_cpl(cfg: Table1Config, data: TaskData, queries, seeds: Sequence[int]) 
                     extras[r].append(ext[r])
                 bar.set_postfix(mean_score=f"{np.mean(scores):.1f}")
     evaluator.close()
+    return histories, extras, metrics
+
+
+# ----------------------------------------------------------------------------- CPL
+def train_cpl(cfg: Table1Config, data: TaskData, queries, seeds: Sequence[int]) -> list[RunResult]:
+    """CPL on the same preference pairs, vmapped over seeds (sharded like IQL), evaluated like IQL."""
+    from prefmmt_jax.rl import cpl
+
+    train_labels, _ = queries
+    pairs = cpl.pair_dataset(_pairs(cfg, data, train_labels))
+    cpl_cfg = cpl.CPLConfig(hidden_dims=tuple(cfg.cpl_hidden), batch_size=cfg.cpl_batch_size,
+                            max_steps=cfg.cpl_updates, warmup_steps=min(cfg.cpl_warmup, cfg.cpl_updates))
+    states = cpl.init_runs(_run_keys(seeds, _CPL_TAG), cpl.CPLHparams.cpl(), cpl_cfg, data.obs_dim,
+                           data.act_dim)
+    mesh = par.run_mesh()
+    states, n_real = par.pad_runs(states, par.mesh_size(mesh))
+    states = par.shard_runs(states, mesh)
+    pairs = par.replicate(pairs, mesh)
+    actor = cpl.actor_def(cpl_cfg, data.act_dim)
+    histories, extras, metrics = _train_and_evaluate(
+        cfg, data, actor, lambda st, n: cpl.update_runs(st, pairs, n), states, cfg.cpl_updates, seeds,
+        n_real, f"CPL {data.spec.name} x{n_real} runs")
     final_metrics = jax.device_get(par.unpad(metrics, n_real))
     return [RunResult(histories[r][-1][1], tuple(histories[r]),
                       {"final_eval": extras[r][-1], "eval_details": extras[r],
