@@ -107,7 +107,19 @@ def _apply_kwargs(dropout_key):
     return dict(training=True, rngs={"dropout": dropout_key})
 
 
-class NormalTanhPolicy(nn.Module):
+class _PolicyApply:
+    """Pure-function entry points shared by the policies: init and (mean, log_std) of a batch."""
+
+    @nn.nowrap
+    def init_params(self, key, obs_dim: int):
+        return self.init(key, jnp.zeros((1, obs_dim)))["params"]
+
+    @nn.nowrap
+    def dist_params(self, params, observations, dropout_key=None):
+        return self.apply({"params": params}, observations, **_apply_kwargs(dropout_key))
+
+
+class NormalTanhPolicy(_PolicyApply, nn.Module):
     """IQL's actor as PT configures it: N(tanh(mu(s)), exp(log_std)) with a state-independent
     log_std parameter. This is NOT a tanh-squashed distribution: tanh is applied to the mean only,
     so samples can leave [-1, 1] (`sample` clips them, like IQL's `sample_actions`).
@@ -135,14 +147,6 @@ class NormalTanhPolicy(nn.Module):
             log_std = self.param("log_stds", nn.initializers.zeros, (self.action_dim,))
             log_std = jnp.broadcast_to(log_std, mean.shape)
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
-
-    @nn.nowrap
-    def init_params(self, key, obs_dim: int):
-        return self.init(key, jnp.zeros((1, obs_dim)))["params"]
-
-    @nn.nowrap
-    def dist_params(self, params, observations, dropout_key=None):
-        return self.apply({"params": params}, observations, **_apply_kwargs(dropout_key))
 
     @nn.nowrap
     def log_prob(self, params, observations, actions, dropout_key=None):
@@ -174,7 +178,7 @@ def _log1m_tanh_sq(u):
     return 2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u))
 
 
-class TanhGaussianPolicy(nn.Module):
+class TanhGaussianPolicy(_PolicyApply, nn.Module):
     """SAC actor: a = tanh(u), u ~ N(mu(s), exp(log_std(s))); log-prob includes the tanh Jacobian."""
 
     hidden_dims: Sequence[int] = (256, 256)
@@ -190,14 +194,6 @@ class TanhGaussianPolicy(nn.Module):
         mean = nn.Dense(self.action_dim, kernel_init=default_init())(h)
         log_std = nn.Dense(self.action_dim, kernel_init=default_init())(h)
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
-
-    @nn.nowrap
-    def init_params(self, key, obs_dim: int):
-        return self.init(key, jnp.zeros((1, obs_dim)))["params"]
-
-    @nn.nowrap
-    def dist_params(self, params, observations, dropout_key=None):
-        return self.apply({"params": params}, observations, **_apply_kwargs(dropout_key))
 
     @nn.nowrap
     def sample_and_log_prob(self, params, observations, key, dropout_key=None):
