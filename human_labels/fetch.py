@@ -21,7 +21,7 @@ import tempfile
 import urllib.error
 import urllib.request
 
-from prefmmt_jax.data.atomic import atomic_write_bytes
+from prefmmt_jax.data.atomic import atomic_write_bytes, replace_dir
 from prefmmt_jax.data.labels import load_pt_labels
 from prefmmt_jax.errors import PrefMMTInputError
 
@@ -106,17 +106,6 @@ def _check_trio(task: str, names: list[str]) -> None:
                          f"found {sorted(names)}")
 
 
-def _replace_dir(src: str, dst: str) -> None:
-    """Move the complete folder `src` onto `dst` (replacing an old copy) without a half state."""
-    old = None
-    if os.path.exists(dst):
-        old = src + ".old"
-        os.replace(dst, old)
-    os.replace(src, dst)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-
-
 def fetch(url: str, out: str, tasks: list[str] | None = None, timeout: float = 60.0) -> dict:
     """Download, filter, verify and install the label folders; returns a summary dict."""
     out = os.path.abspath(out)
@@ -154,7 +143,7 @@ def fetch(url: str, out: str, tasks: list[str] | None = None, timeout: float = 6
                 raise FetchError(f"task {task}: {exc}") from exc
             counts[task] = len(labels)
         for task in wanted:
-            _replace_dir(os.path.join(staging, "tasks", task), os.path.join(out, task))
+            replace_dir(os.path.join(staging, "tasks", task), os.path.join(out, task))
         summary = {"url": url, "sha256": sha256, "pt_commit_default": PT_COMMIT, "tasks": counts,
                    "md5": files, "skipped": skipped}
         atomic_write_bytes(os.path.join(out, "FETCHED.json"),

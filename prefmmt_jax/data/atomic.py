@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import tempfile
 from typing import Iterator
 
@@ -38,3 +39,16 @@ def atomic_write_bytes(path: str | os.PathLike, payload: bytes) -> None:
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as handle:
             handle.write(payload)
+
+
+def replace_dir(src: str | os.PathLike, dst: str | os.PathLike) -> None:
+    """Move the complete folder `src` onto `dst`, replacing an old copy, with no half state under
+    `dst` (the old copy is moved aside first and removed after the swap)."""
+    src, dst = os.fspath(src), os.fspath(dst)
+    old = None
+    if os.path.exists(dst):
+        old = src + ".old"
+        os.replace(dst, old)
+    os.replace(src, dst)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)

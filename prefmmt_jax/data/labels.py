@@ -19,7 +19,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from prefmmt_jax.data.atomic import atomic_path, atomic_write_bytes
+from prefmmt_jax.data.atomic import atomic_path, atomic_write_bytes, replace_dir
 from prefmmt_jax.errors import PrefMMTInputError
 
 DEFAULT_QUERY_LEN = 100  # every D4RL task in PT; not encoded in PT's D4RL file names
@@ -317,13 +317,7 @@ def write_pt_labels(folder: str | os.PathLike, labels: PreferenceLabels) -> dict
     try:
         for name, obj in files.items():
             atomic_write_bytes(os.path.join(staging, name), _pt_pickle_bytes(obj))
-        old = None
-        if os.path.exists(folder):
-            old = staging + ".old"
-            os.replace(folder, old)
-        os.replace(staging, folder)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        replace_dir(staging, folder)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
