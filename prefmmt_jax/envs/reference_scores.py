@@ -24,6 +24,7 @@ import numpy as np
 
 from prefmmt_jax.data.atomic import atomic_write_bytes
 from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.paths import data_cache_dir
 
 # d4rl/infos.py: v2 gym-MuJoCo entries inherit the `<env>-random-v0` values.
 D4RL_REF_MIN: Dict[str, float] = {
@@ -46,11 +47,6 @@ D4RL_REF_MAX: Dict[str, float] = {
 }
 REFERENCE_FILE = "reference_scores.json"
 METAWORLD_TASKS = ("sweep-into", "drawer-open", "button-press", "window-close")
-
-
-def data_cache_dir() -> pathlib.Path:
-    env = os.environ.get("PREFMMT_DATA")
-    return pathlib.Path(env) if env else pathlib.Path.home() / ".cache" / "prefmmt_jax"
 
 
 def reference_family(task: str) -> str:

@@ -65,8 +65,8 @@ def config_from_args(args) -> tcfg.Table1Config:
 def enable_compile_cache(cfg: tcfg.Table1Config) -> str:
     """Reuse compiled XLA programs across runs and resumes (a resumed sweep skips most compiles)."""
     import jax
-    root = cfg.cache_dir or os.environ.get("PREFMMT_DATA") or os.path.join(os.path.expanduser("~"), ".cache",
-                                                                           "prefmmt_jax")
+    from prefmmt_jax.paths import data_cache_dir
+    root = cfg.cache_dir or os.fspath(data_cache_dir())
     path = os.path.join(root, "jax_cache")
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)

@@ -51,6 +51,7 @@ from prefmmt_jax.envs.antmaze import AntMazeConfig, AntMazeEnv, GOAL_THRESHOLD, 
 from prefmmt_jax.envs.base import Env, EnvState, as_float
 from prefmmt_jax.envs.maze import Maze, MazeArrays
 from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.paths import preset_root
 from prefmmt_jax.rl.networks import TanhGaussianPolicy
 from prefmmt_jax.rl.sac import SACConfig, SACHparams
 
@@ -479,7 +480,6 @@ def ensure_antmaze_data(task: str, preset: Any = "tiny", cache_dir=None, seed: i
     ``generate.api.ensure_task_data``: ``hdf5``, ``env_id``, ``task``, ``domain``, ``root``,
     ``labels`` ({teacher: {pt_dir, pt_data_dir, npz, n_pairs}, query_len}), ``references``
     (None: AntMaze is scored 0/1 with D4RL's REF 0 / 1), plus ``skipped``."""
-    from prefmmt_jax.generate.api import preset_root
     from prefmmt_jax.generate.manifest import Manifest
     from prefmmt_jax.generate.presets import recipe_hash
 

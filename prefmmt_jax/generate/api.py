@@ -20,28 +20,19 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import os
-import pathlib
 from typing import Callable, Dict, Iterable, Optional, Tuple
 
 from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.generate import locomotion, metaworld
 from prefmmt_jax.generate.manifest import Manifest
 from prefmmt_jax.generate.preferences import build_labels, label_outputs, label_paths
+from prefmmt_jax.paths import data_cache_dir, preset_root
 from prefmmt_jax.generate.presets import (LOCOMOTION_QUERY_LEN, METAWORLD_QUERY_LEN, get_preset,
                                           recipe_hash)
 
 TABLE1_TASKS = ("hopper-medium-replay", "hopper-medium-expert", "walker2d-medium-replay",
                 "walker2d-medium-expert", "sweep-into", "drawer-open", "button-press", "window-close")
 LABELLED_LOCOMOTION = ("medium-replay", "medium-expert")
-
-
-def default_cache_dir() -> pathlib.Path:
-    env = os.environ.get("PREFMMT_DATA")
-    return pathlib.Path(env) if env else pathlib.Path.home() / ".cache" / "prefmmt_jax"
-
-
-def preset_root(cache_dir, preset: str) -> str:
-    return os.path.join(os.fspath(cache_dir if cache_dir is not None else default_cache_dir()), preset)
 
 
 def parse_task(task: str) -> Tuple[str, str, Optional[str]]:
@@ -94,7 +85,7 @@ def build(preset: str, tasks: Iterable[str], cache_dir=None, progress: bool = Tr
     simulate a kill. Returns ``{task: ensure_task_data-style paths}``."""
     from tqdm.auto import tqdm
 
-    cache_dir = os.fspath(cache_dir if cache_dir is not None else default_cache_dir())
+    cache_dir = os.fspath(cache_dir if cache_dir is not None else data_cache_dir())
     spec = get_preset(preset)
     mw_preset = metaworld_preset or spec.metaworld
     root = preset_root(cache_dir, preset)

@@ -32,9 +32,10 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from prefmmt_jax.generate.api import build, default_cache_dir
+    from prefmmt_jax.generate.api import build
+    from prefmmt_jax.paths import data_cache_dir
 
-    out = args.out or os.fspath(default_cache_dir())
+    out = args.out or os.fspath(data_cache_dir())
     if not args.no_compile_cache:
         import jax
         # MJX functions take 20-60 s to compile on CPU; a persistent cache makes reruns start fast.
