@@ -55,28 +55,33 @@ def cpl_pairs(n, t, obs_dim, act_dim, seed=0):
             "labels": jnp.asarray(labels)}
 
 
-def bench_learner(name, module, make_config, hparams, data, obs_dim, act_dim, n_steps, n_loop, unrolls, runs):
-    """Returns a dict of rates for one learner (module = iql or cpl)."""
+def bench_learner(name, module, make_config, hparams, data, obs_dim, act_dim, n_steps, n_loop, unrolls, runs,
+                  baseline=None):
+    """Returns a dict of rates for one learner (module = iql or cpl).
+
+    `baseline`: the per-step loop rate measured earlier in this run (then it is not re-measured)."""
     res = {}
     key = jax.random.PRNGKey(0)
     config = make_config(1)
     state = module.init_state(config, hparams, key, obs_dim, act_dim)
 
-    # baseline: one jitted update per Python call
-    step = module.update_step
-    _, compile_s = timed(lambda: step(state, data))
-    s = state
+    if baseline is not None:
+        res["per_step_updates_per_s"] = baseline
+    else:  # baseline: one jitted update per Python call
+        step = module.update_step
+        _, compile_s = timed(lambda: step(state, data))
+        s = state
 
-    def loop():
-        nonlocal s
-        for _ in range(n_loop):
-            s, m = step(s, data)
-        return s
+        def loop():
+            nonlocal s
+            for _ in range(n_loop):
+                s, m = step(s, data)
+            return s
 
-    _, loop_s = timed(loop)
-    res["per_step_updates_per_s"] = n_loop / loop_s
-    print(f"[{name}] per-update jit loop: {res['per_step_updates_per_s']:.0f} updates/s "
-          f"(compile {compile_s:.1f}s)", flush=True)
+        _, loop_s = timed(loop)
+        res["per_step_updates_per_s"] = n_loop / loop_s
+        print(f"[{name}] per-update jit loop: {res['per_step_updates_per_s']:.0f} updates/s "
+              f"(compile {compile_s:.1f}s)", flush=True)
 
     best = 0.0
     for unroll in unrolls:
@@ -120,6 +125,9 @@ def main(argv=None):
     parser.add_argument("--runs", default=None, help="comma-separated vmapped run counts")
     parser.add_argument("--unrolls", default=None, help="comma-separated lax.scan unrolls to try")
     parser.add_argument("--skip_cpl", action="store_true")
+    parser.add_argument("--dtypes", default="float32",
+                        help="comma-separated compute dtypes (float32, bfloat16); the per-step baseline is "
+                             "measured once, with the first")
     args = parser.parse_args(argv)
 
     if args.quick:
@@ -133,22 +141,34 @@ def main(argv=None):
     unrolls = [int(u) for u in args.unrolls.split(",")] if args.unrolls else unrolls
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
 
+    dtypes = args.dtypes.split(",")
     results = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(), "quick": args.quick}
     data = iql_dataset(iql_n, 17, 6)
-    results["iql"] = bench_learner(
-        "IQL", iql, lambda u: iql.IQLConfig(hidden_dims=hidden, batch_size=256, scan_unroll=u),
-        iql.IQLHparams.locomotion(), data, 17, 6, n_steps, n_loop, unrolls, runs)
+    baseline = None
+    for dtype in dtypes:
+        tag = "iql" if dtype == "float32" else f"iql_{dtype}"
+        results[tag] = bench_learner(
+            f"IQL {dtype}", iql,
+            lambda u: iql.IQLConfig(hidden_dims=hidden, batch_size=256, scan_unroll=u, compute_dtype=dtype),
+            iql.IQLHparams.locomotion(), data, 17, 6, n_steps, n_loop, unrolls, runs, baseline)
+        baseline = results[tag]["per_step_updates_per_s"]
     del data
     if not args.skip_cpl:
         pairs = cpl_pairs(cpl_n, cpl_t, 39, 4)
         cpl_steps = max(10, n_steps // 5)
-        results["cpl"] = bench_learner(
-            "CPL", cpl, lambda u: cpl.CPLConfig(hidden_dims=cpl_hidden, scan_unroll=u),
-            cpl.CPLHparams.cpl(), pairs, 39, 4, cpl_steps, max(10, n_loop // 5), unrolls, runs)
-    iql_res = results["iql"]
-    results["goals"] = {"iql_one_seed_10k": iql_res["fused_updates_per_s"] >= 10_000,
-                        "iql_vmapped_200k": max([v for k, v in iql_res.items() if k.endswith("agent_updates_per_s")] or [0])
-                        >= 200_000}
+        baseline = None
+        for dtype in dtypes:
+            tag = "cpl" if dtype == "float32" else f"cpl_{dtype}"
+            results[tag] = bench_learner(
+                f"CPL {dtype}", cpl,
+                lambda u: cpl.CPLConfig(hidden_dims=cpl_hidden, scan_unroll=u, compute_dtype=dtype),
+                cpl.CPLHparams.cpl(), pairs, 39, 4, cpl_steps, max(10, n_loop // 5), unrolls, runs, baseline)
+            baseline = results[tag]["per_step_updates_per_s"]
+    iql_rows = [v for k, v in results.items() if k.startswith("iql")]
+    best_one = max(r["fused_updates_per_s"] for r in iql_rows)
+    best_vm = max([v for r in iql_rows for k, v in r.items() if k.endswith("agent_updates_per_s")] or [0])
+    results["goals"] = {"iql_one_seed_10k": best_one >= 10_000, "iql_vmapped_200k": best_vm >= 200_000,
+                        "best_one_seed_updates_per_s": best_one, "best_vmapped_agent_updates_per_s": best_vm}
     print(json.dumps({"bench": "iql", **results}))
 
 

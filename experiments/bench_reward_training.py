@@ -6,7 +6,8 @@ README's batch; 100 pairs = "100 queries", one step per epoch) this times, in th
 - baseline: PT's loop -- host-side permutation, numpy slicing, one jitted `train_step` per minibatch.
 It prints ms/step, steps/s, the fused/baseline ratio, compile times and the projected wall time of
 10k PrefMMT steps with 100 queries (the paper's setting: 10 000 epochs x 1 step; target <= 30 s on
-an H100). `--bf16` computes in bfloat16 (float32 params). `--quick`: tiny models on CPU.
+an H100). `--dtypes float32,bfloat16` also times bfloat16 compute (float32 params); the per-step
+baseline is measured with the first dtype only. `--quick`: tiny models on CPU.
 
     python experiments/bench_reward_training.py            # GPU, published sizes
     python experiments/bench_reward_training.py --quick    # CPU smoke run
@@ -43,10 +44,9 @@ def _block(tree):
     return jax.block_until_ready(tree)
 
 
-def bench_one(name: str, n_pairs: int, args) -> dict:
+def bench_one(name: str, n_pairs: int, dtype: str, with_baseline: bool, args) -> dict:
     preset = "tiny" if args.quick else "paper"
-    overrides = {"dtype": "bfloat16"} if args.bf16 else {}
-    model_cfg = get_config(name, preset, **overrides)
+    model_cfg = get_config(name, preset, dtype=dtype)
     host_pairs = synthetic_pairs(n_pairs, args.query_len, args.obs_dim, args.act_dim)
     pairs = trainer.prepare_pairs(host_pairs)
     train_cfg = default_train_config(name, batch_size=args.batch_size, n_epochs=10000, query_len=args.query_len,
@@ -66,8 +66,16 @@ def bench_one(name: str, n_pairs: int, args) -> dict:
     fused_seconds = time.perf_counter() - start
     fused_steps = epochs * per_epoch
 
-    # baseline: PT's loop, one jitted update per minibatch, batches sliced on the host
+    fused_rate = fused_steps / fused_seconds
     batch_size = train_cfg.effective_batch_size
+    row = {"model": name, "preset": preset, "dtype": model_cfg.dtype, "pairs": n_pairs, "batch": batch_size,
+           "T": args.query_len, "steps_per_epoch": per_epoch,
+           "fused_steps": fused_steps, "fused_ms_per_step": 1e3 / fused_rate, "fused_steps_per_s": fused_rate,
+           "fused_compile_s": fused_compile, "final_train_loss": float(metrics["loss"])}
+    if not with_baseline:
+        return row
+
+    # baseline: PT's loop, one jitted update per minibatch, batches sliced on the host
     rng = np.random.default_rng(0)
     keys = trainer.PAIR_KEYS
 
@@ -91,15 +99,10 @@ def bench_one(name: str, n_pairs: int, args) -> dict:
     _block(step_metrics)
     base_seconds = time.perf_counter() - start
 
-    fused_rate = fused_steps / fused_seconds
     base_rate = done / base_seconds
-    return {"model": name, "preset": preset, "dtype": model_cfg.dtype, "pairs": n_pairs, "batch": batch_size,
-            "T": args.query_len, "steps_per_epoch": per_epoch,
-            "fused_steps": fused_steps, "fused_ms_per_step": 1e3 / fused_rate, "fused_steps_per_s": fused_rate,
-            "baseline_steps": done, "baseline_ms_per_step": 1e3 / base_rate, "baseline_steps_per_s": base_rate,
-            "ratio_fused_over_baseline": fused_rate / base_rate,
-            "fused_compile_s": fused_compile, "step_compile_s": step_compile,
-            "final_train_loss": float(metrics["loss"])}
+    row.update({"baseline_steps": done, "baseline_ms_per_step": 1e3 / base_rate, "baseline_steps_per_s": base_rate,
+                "ratio_fused_over_baseline": fused_rate / base_rate, "step_compile_s": step_compile})
+    return row
 
 
 def main(argv=None) -> dict:
@@ -113,7 +116,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--act_dim", type=int, default=6)
     parser.add_argument("--steps", type=int, default=300, help="timed fused steps")
     parser.add_argument("--baseline_steps", type=int, default=100, help="timed per-step-loop steps")
-    parser.add_argument("--bf16", action="store_true", help="compute in bfloat16 (float32 params)")
+    parser.add_argument("--dtypes", default="float32",
+                        help="comma-separated compute dtypes (float32, bfloat16; params stay float32)")
     args = parser.parse_args(argv)
     if args.quick:
         args.query_len, args.steps, args.baseline_steps = 10, 20, 10
@@ -123,23 +127,30 @@ def main(argv=None) -> dict:
     device = jax.devices()[0]
     print(f"device: {device.platform} {device.device_kind}; jax {jax.__version__}", flush=True)
     rows = []
+    dtypes = args.dtypes.split(",")
     for name in args.models.split(","):
         for n_pairs in (int(p) for p in args.pairs.split(",")):
-            row = bench_one(name, n_pairs, args)
-            rows.append(row)
-            print(f"{name:8s} {row['dtype']:8s} pairs {n_pairs:4d} (batch {row['batch']}, T {row['T']}): "
-                  f"fused {row['fused_ms_per_step']:8.2f} ms/step ({row['fused_steps_per_s']:7.1f} steps/s) | "
-                  f"per-step loop {row['baseline_ms_per_step']:8.2f} ms/step | ratio {row['ratio_fused_over_baseline']:.2f}x"
-                  f" | compile {row['fused_compile_s']:.1f}s / {row['step_compile_s']:.1f}s", flush=True)
+            for dtype in dtypes:
+                row = bench_one(name, n_pairs, dtype, dtype == dtypes[0], args)
+                rows.append(row)
+                line = (f"{name:8s} {row['dtype']:8s} pairs {n_pairs:4d} (batch {row['batch']}, T {row['T']}): "
+                        f"fused {row['fused_ms_per_step']:8.2f} ms/step ({row['fused_steps_per_s']:7.1f} steps/s)"
+                        f" | compile {row['fused_compile_s']:.1f}s")
+                if "baseline_ms_per_step" in row:
+                    line += (f" | per-step loop {row['baseline_ms_per_step']:8.2f} ms/step (compile "
+                             f"{row['step_compile_s']:.1f}s) | ratio {row['ratio_fused_over_baseline']:.2f}x")
+                print(line, flush=True)
     result = {"bench": "reward_training", "device": f"{device.platform}:{device.device_kind}",
-              "jax": jax.__version__, "quick": args.quick, "bf16": args.bf16, "rows": rows}
-    target = [r for r in rows if r["model"] == "PrefMMT" and r["pairs"] == min(int(p) for p in args.pairs.split(","))]
+              "jax": jax.__version__, "quick": args.quick, "dtypes": dtypes, "rows": rows}
+    fewest = min(int(p) for p in args.pairs.split(","))
+    target = [r for r in rows if r["model"] == "PrefMMT" and r["pairs"] == fewest]
     if target:
-        projected = 10000 / target[0]["fused_steps_per_s"]
+        best = max(target, key=lambda r: r["fused_steps_per_s"])
+        projected = 10000 / best["fused_steps_per_s"]
         result["projected_10k_prefmmt_steps_s"] = projected
         result["target_10k_steps_s"] = 30.0
-        print(f"projected 10k PrefMMT steps with {target[0]['pairs']} queries: {projected:.1f} s "
-              f"(target <= 30 s on H100, excluding {target[0]['fused_compile_s']:.1f} s compile)", flush=True)
+        print(f"projected 10k PrefMMT steps with {best['pairs']} queries ({best['dtype']}): {projected:.1f} s "
+              f"(target <= 30 s on H100, excluding {best['fused_compile_s']:.1f} s compile)", flush=True)
     print(json.dumps(result))
     return result
 

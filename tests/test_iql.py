@@ -153,3 +153,28 @@ def test_update_runs_rejects_unknown_per_run_key():
     with pytest.raises(PrefMMTInputError, match="hparams"):
         iql.init_runs(jax.random.split(jax.random.PRNGKey(0), 2), iql.stack_hparams([iql.IQLHparams()] * 3),
                       TINY, 3, 2)
+
+
+def test_bfloat16_compute_keeps_float32_params_and_learns():
+    """compute_dtype='bfloat16' runs the dense layers in bf16 (seen in the jaxpr), keeps params,
+    optimiser state and outputs float32, and still learns the bandit (looser tolerance than f32)."""
+    with pytest.raises(PrefMMTInputError, match="compute_dtype"):
+        iql.IQLConfig(compute_dtype="float16")
+    cfg = iql.IQLConfig(hidden_dims=(32, 32), batch_size=128, max_steps=3000, compute_dtype="bfloat16")
+    hp = iql.IQLHparams.antmaze(actor_lr=1e-3, critic_lr=1e-3, value_lr=1e-3)
+    state = iql.init_state(cfg, hp, jax.random.PRNGKey(0), 1, 1)
+    floats = [x.dtype for x in jax.tree_util.tree_leaves((state.actor, state.critic, state.value))
+              if jnp.issubdtype(x.dtype, jnp.floating)]
+    assert set(floats) == {np.dtype(np.float32)}
+    critic = iql.critic_def(cfg)
+    obs, act = jnp.zeros((4, 1)), jnp.zeros((4, 1))
+    jaxpr = str(jax.make_jaxpr(lambda p: critic.apply({"params": p}, obs, act))(state.critic.params))
+    assert "bf16" in jaxpr and critic.apply({"params": state.critic.params}, obs, act).dtype == jnp.float32
+
+    data = iql_dataset(bandit_qdata())
+    state, _ = iql.update_chunk(state, data, 3000)
+    assert {x.dtype for x in jax.tree_util.tree_leaves(state.actor.params)} == {np.dtype(np.float32)}
+    eval_s = jnp.linspace(-0.9, 0.9, 19)[:, None]
+    err = float(jnp.mean(jnp.abs(iql.actor_def(cfg, 1).deterministic(state.actor.params, eval_s) - 0.6 * eval_s)))
+    print("bf16 bandit |pi(s) - f(s)|:", err)
+    assert err < 0.08   # BC on the same data: ~0.15 (test_iql_learns_bandit_optimal_action)

@@ -155,3 +155,88 @@ def test_real_iql_update_runs_sharded_over_four_devices_equals_one_device():
         assert len(a) % 6 == 0
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
     assert len(set(np.round(out["one"]["critic_loss"], 6))) == 6      # runs differ
+
+
+def test_reward_training_and_relabel_sharded_over_four_devices_equal_one_device():
+    """The other two users of the run axis: `fit_many_seeds` (3 seeds, padded to 4) and
+    `relabel_runs` (3 models), on 1 device and on 4 fake devices."""
+    out = _child("""
+    from prefmmt_jax.models import build_model, get_config, init_variables
+    from prefmmt_jax.rl import relabel as rl
+    from prefmmt_jax.training import default_hparams, default_train_config, trainer
+    from prefmmt_jax.training.reward_model import RewardModel
+
+    def pairs(n, steps, seed):
+        r = np.random.default_rng(seed)
+        ts = np.tile(np.arange(1, steps + 1, dtype=np.int32), (n, 1))
+        return dict(observations=r.normal(size=(n, steps, 3)).astype(np.float32),
+                    actions=r.uniform(-1, 1, size=(n, steps, 2)).astype(np.float32),
+                    observations_2=r.normal(size=(n, steps, 3)).astype(np.float32),
+                    actions_2=r.uniform(-1, 1, size=(n, steps, 2)).astype(np.float32),
+                    timestep_1=ts, timestep_2=ts.copy(), labels=np.eye(2, dtype=np.float32)[r.integers(0, 2, n)])
+
+    model_cfg = get_config("PrefMMT", "tiny")
+    train_cfg = default_train_config("PrefMMT", batch_size=4, n_epochs=2, query_len=5, num_query=8, eval_every=1)
+    q = {"observations": rng.normal(size=(40, 3)).astype(np.float32),
+         "actions": rng.uniform(-1, 1, (40, 2)).astype(np.float32),
+         "next_observations": rng.normal(size=(40, 3)).astype(np.float32),
+         "terminals": (np.arange(40) % 13 == 12).astype(np.float32)}
+    out = {}
+    for name, mesh in (("one", par.run_mesh(jax.devices()[:1])), ("four", par.run_mesh())):
+        fit = trainer.fit_many_seeds(model_cfg, train_cfg, default_hparams("PrefMMT"), pairs(8, 5, 1),
+                                     pairs(4, 5, 2), seeds=[0, 1, 2], progress=False, mesh=mesh)
+        models = [RewardModel(config=model_cfg, obs_dim=3, act_dim=2,
+                              params=jax.tree_util.tree_map(lambda x: np.asarray(x)[i], fit.best_params))
+                  for i in range(3)]
+        rewards = rl.relabel_runs(q, models, seq_len=4, chunk_size=16, mesh=mesh)
+        out[name] = {"eval_loss": [[h["eval_loss"] for h in hist] for hist in fit.history],
+                     "n_best": int(jax.tree_util.tree_leaves(fit.best_params)[0].shape[0]),
+                     "best_epoch": np.asarray(fit.best_epoch).tolist(),
+                     "rewards": rewards.tolist()}
+    print(json.dumps(out))
+    """)
+    one, four = out["one"], out["four"]
+    assert one["n_best"] == four["n_best"] == 3 and len(four["rewards"]) == 3      # padding dropped
+    np.testing.assert_allclose(four["eval_loss"], one["eval_loss"], rtol=1e-5, atol=1e-6)
+    assert four["best_epoch"] == one["best_epoch"]
+    # Up to one shift per model: the reward head's output bias has an exact gradient of 0 (a shared
+    # shift cancels in score_1 - score_2), so Adam turns rounding noise there into +-lr steps.
+    centred = lambda r: np.asarray(r) - np.asarray(r).mean(axis=1, keepdims=True)
+    np.testing.assert_allclose(centred(four["rewards"]), centred(one["rewards"]), rtol=1e-4, atol=1e-5)
+    assert len({round(l[-1], 6) for l in one["eval_loss"]}) == 3                  # seeds differ
+
+
+def test_evaluation_rollouts_sharded_over_four_devices_equal_unsharded():
+    """The Table 1 evaluator takes the learners' padded, sharded params and rolls out sharded;
+    scores equal an unsharded vmap of the same rollout, for 6 runs (padded to 8)."""
+    out = _child("""
+    import sys, types
+    sys.path.insert(0, "tests")
+    from test_sac import PointMass
+    from prefmmt_jax.envs import evaluation, registry
+    from prefmmt_jax.experiments.stages import RunEvaluator
+
+    registry.register("pointmass-sharding", lambda: PointMass(), overwrite=True)
+    policy = lambda params, obs: jnp.tanh(obs @ params["w"])
+    params = {"w": jnp.asarray(rng.normal(size=(6, 3, 1)).astype(np.float32))}
+    keys = jax.random.split(jax.random.PRNGKey(5), 6)
+
+    class ReturnsEvaluator(RunEvaluator):
+        def _score(self, returns, success):
+            return float(np.mean(returns))
+
+    cfg = types.SimpleNamespace(eval_max_steps=None)
+    data = types.SimpleNamespace(spec=types.SimpleNamespace(name="pointmass-sharding"), info={})
+    mesh = par.run_mesh()
+    padded, n_real = par.pad_runs(params, par.mesh_size(mesh))
+    sharded = par.shard_runs(padded, mesh)
+    scores, extras = ReturnsEvaluator(cfg, data, policy, 4)(sharded, keys)
+    env = evaluation._cached_env("pointmass-sharding", {})
+    rollout = evaluation.mjx_rollout_fn(env, policy, 4, env.episode_length)
+    ref = np.asarray(jax.vmap(rollout)(params, keys)[0]).mean(axis=1)
+    print(json.dumps({"scores": scores, "ref": ref.tolist(), "n_devices": len(sharded["w"].sharding.device_set),
+                      "padded": int(padded["w"].shape[0])}))
+    """)
+    assert out["n_devices"] == 4 and out["padded"] == 8 and len(out["scores"]) == 6
+    np.testing.assert_allclose(out["scores"], out["ref"], rtol=1e-5, atol=1e-5)
+    assert len(set(np.round(out["scores"], 4))) == 6

@@ -214,3 +214,44 @@ def test_relabel_and_normalize_end_to_end():
     expected = rl.normalize_rewards(pt_reference(q, causal_reward_fn, 5), dones, "locomotion", 1000)
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-3)
     np.testing.assert_allclose(rl.relabel_and_normalize(q, None, "antmaze-medium-play-v2"), q["rewards"] - 1)
+
+
+def _tiny_models(name, n, obs=OBS, act=ACT):
+    from prefmmt_jax.models import build_model, get_config, init_variables
+    from prefmmt_jax.training.reward_model import RewardModel
+
+    config = get_config(name, preset="tiny")
+    return [RewardModel(config=config, obs_dim=obs, act_dim=act,
+                        params=init_variables(build_model(config, obs, act), jax.random.PRNGKey(10 + i))["params"])
+            for i in range(n)]
+
+
+@pytest.mark.parametrize("name,mr", [("PrefMMT", False), ("MR", True)])
+def test_relabel_runs_equals_one_model_at_a_time(name, mr):
+    """R models of one config in one vmapped program give each model's own relabel (and the PT loop)."""
+    q = make_qdata(seed=6)
+    models = _tiny_models(name, 3)
+    got = rl.relabel_runs(q, models, seq_len=4, chunk_size=8, mr=mr)
+    assert got.shape == (3, len(q["observations"]))
+    for i, model in enumerate(models):
+        single = rl.relabel_transitions(q, model, chunk_size=8) if mr else rl.relabel(q, model, seq_len=4, chunk_size=8)
+        # vmapped matmuls reorder float sums: agree to ~1e-6 of the rewards' scale (~1e2 here)
+        np.testing.assert_allclose(got[i], single, rtol=1e-5, atol=1e-6 * np.abs(single).max())
+    assert not np.allclose(got[0], got[1])                    # different params, different rewards
+    if not mr:
+        expected = pt_reference(q, lambda o, a, t, m: np.asarray(models[2].rewards(o, a, t, m)), seq_len=4)
+        np.testing.assert_allclose(got[2], expected, rtol=1e-4, atol=1e-5)
+    normed = rl.relabel_and_normalize_runs(q, models, "hopper-medium-replay-v2", seq_len=4, chunk_size=8, mr=mr)
+    for i, model in enumerate(models):
+        np.testing.assert_allclose(normed[i], rl.relabel_and_normalize(q, model, "hopper-medium-replay-v2",
+                                                                       seq_len=4, chunk_size=8, mr=mr),
+                                   rtol=1e-5, atol=1e-5)
+
+
+def test_relabel_runs_rejects_mixed_models():
+    a = _tiny_models("PrefMMT", 1)[0]
+    b = _tiny_models("PT", 1)[0]
+    with pytest.raises(PrefMMTInputError, match="differs in config"):
+        rl.relabel_runs(make_qdata(), [a, b], seq_len=4)
+    with pytest.raises(PrefMMTInputError, match="no reward models"):
+        rl.relabel_runs(make_qdata(), [], seq_len=4)

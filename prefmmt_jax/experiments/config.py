@@ -104,7 +104,7 @@ class Table1Config:
     reward_batch_size: int = 256
     # relabelling (pt_contract.md §4.3; PT's default window is 25)
     seq_len: int = 25
-    relabel_batch_size: int = 4096        # windows per relabel call (memory knob only)
+    relabel_batch_size: int = 4096        # windows per relabel call and model (memory knob only)
     # IQL
     iql_updates: int = 1_000_000
     iql_batch_size: int = 256

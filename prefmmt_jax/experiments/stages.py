@@ -125,16 +125,14 @@ def checkpoint_ready(path: pathlib.Path) -> bool:
 
 
 def relabel(cfg: Table1Config, data: TaskData, method: str, ckpt_dirs) -> np.ndarray:
-    """PT's windowed relabel (MR: per transition) + PT's normalisation, one row per checkpoint."""
-    from prefmmt_jax.rl.relabel import relabel_and_normalize
+    """PT's windowed relabel (MR: per transition) + PT's normalisation, one row per checkpoint:
+    the seeds of a method are one vmapped program, their run axis sharded over the devices."""
+    from prefmmt_jax.rl.relabel import relabel_and_normalize_runs
     from prefmmt_jax.training import load_reward_model
 
-    rows = []
-    for path in ckpt_dirs:
-        model = load_reward_model(str(path))
-        rows.append(relabel_and_normalize(data.dataset, model, data.spec.name, seq_len=cfg.seq_len,
-                                          mr=(method == "MR"), chunk_size=cfg.relabel_batch_size))
-    return np.stack(rows).astype(np.float32)
+    models = [load_reward_model(str(path)) for path in ckpt_dirs]
+    return relabel_and_normalize_runs(data.dataset, models, data.spec.name, seq_len=cfg.seq_len,
+                                      mr=(method == "MR"), chunk_size=cfg.relabel_batch_size).astype(np.float32)
 
 
 def oracle_rewards(cfg: Table1Config, data: TaskData) -> np.ndarray:
@@ -169,6 +167,8 @@ class RunEvaluator:
                                                                 self.reference_path)))
 
     def __call__(self, params_stacked, keys) -> tuple[list[float], list[dict]]:
+        """Scores of the first ``len(keys)`` runs of ``params_stacked`` (which may carry padding runs
+        and be sharded over the run axis: MJX rollouts then run sharded, like the learners)."""
         n_runs = int(keys.shape[0])
         if self.kind == "mjx":
             from prefmmt_jax.envs import evaluation
@@ -177,7 +177,11 @@ class RunEvaluator:
                 steps = int(self.max_steps or env.episode_length)
                 rollout = evaluation.mjx_rollout_fn(env, self.policy_fn, self.n_episodes, steps)
                 self._vmapped = jax.jit(jax.vmap(rollout))
-            returns, lengths, success = jax.device_get(self._vmapped(params_stacked, keys))
+            mesh = par.run_mesh()
+            params_p, _ = par.pad_runs(params_stacked, par.mesh_size(mesh))
+            keys_p, _ = par.pad_runs(keys, par.mesh_size(mesh))
+            params_p, keys_p = par.shard_runs((params_p, keys_p), mesh)
+            returns, lengths, success = jax.device_get(par.unpad(self._vmapped(params_p, keys_p), n_runs))
             scores, extras = [], []
             for r in range(n_runs):
                 succ = None if success is None else np.asarray(success[r], np.float64)
@@ -188,6 +192,7 @@ class RunEvaluator:
             return scores, extras
         # MetaWorld: one batch of n_runs x n_episodes CPU envs, one vmapped policy call per step
         from prefmmt_jax.envs.metaworld import MetaWorldBatch
+        params_stacked = par.unpad(params_stacked, n_runs)
         n_env = n_runs * self.n_episodes
         if self._batch is None or self._batch.n_envs != n_env:
             if self._batch is not None:
@@ -284,9 +289,8 @@ def _train_and_evaluate(cfg: Table1Config, data: TaskData, actor, update, states
             bar.update(stop - done)
             done = stop
             if stop in points:
-                params = par.unpad(states.actor.params, n_real)
                 keys = jax.vmap(lambda k: jax.random.fold_in(k, stop))(eval_keys)
-                scores, ext = evaluator(params, keys)
+                scores, ext = evaluator(states.actor.params, keys)   # padded + sharded params
                 for r in range(n_real):
                     histories[r].append((stop, scores[r]))
                     extras[r].append(ext[r])

@@ -32,7 +32,7 @@ import optax
 
 from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.rl.iql import NetState, drive_chunks
-from prefmmt_jax.rl.networks import NormalTanhPolicy
+from prefmmt_jax.rl.networks import COMPUTE_DTYPES, NormalTanhPolicy, network_dtype
 
 PAIR_KEYS = ("observations", "actions", "observations_2", "actions_2", "labels")
 PHASES = ("cpl", "bc")
@@ -50,6 +50,7 @@ class CPLConfig:
     bc_steps: int = 0                  # BC pre-training steps before CPL (PrefMMT: none)
     deterministic_policy: bool = False  # log pi ~ -||mu(s) - a||^2 instead of the Gaussian log-density
     scan_unroll: int = 1
+    compute_dtype: str = "float32"     # "bfloat16": dense layers in bf16, params/losses float32
 
     def __post_init__(self):
         object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
@@ -58,6 +59,9 @@ class CPLConfig:
                                     expected="batch_size, max_steps >= 1; warmup_steps, bc_steps >= 0")
         if not 0.0 <= self.dropout < 1.0:
             raise PrefMMTInputError("dropout out of range", field="dropout", expected="0 <= dropout < 1")
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            raise PrefMMTInputError(f"unknown compute dtype {self.compute_dtype!r}", field="compute_dtype",
+                                    expected=f"one of {sorted(COMPUTE_DTYPES)}")
 
 
 @struct.dataclass
@@ -93,7 +97,8 @@ class CPLState:
 
 def actor_def(config: CPLConfig, act_dim: int) -> NormalTanhPolicy:
     return NormalTanhPolicy(hidden_dims=config.hidden_dims, action_dim=act_dim, dropout=config.dropout,
-                            state_dependent_std=False, log_std_min=-5.0, log_std_max=2.0)
+                            state_dependent_std=False, log_std_min=-5.0, log_std_max=2.0,
+                            dtype=network_dtype(config.compute_dtype))
 
 
 # ---------------------------------------------------------------- loss pieces

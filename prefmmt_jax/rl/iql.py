@@ -25,7 +25,7 @@ import numpy as np
 import optax
 
 from prefmmt_jax.errors import PrefMMTInputError
-from prefmmt_jax.rl.networks import DoubleCritic, NormalTanhPolicy, ValueCritic, polyak
+from prefmmt_jax.rl.networks import COMPUTE_DTYPES, DoubleCritic, NormalTanhPolicy, ValueCritic, network_dtype, polyak
 from prefmmt_jax.rl.replay import dataset_size, sample_batch
 
 AWR_WEIGHT_CLIP = 100.0
@@ -41,6 +41,7 @@ class IQLConfig:
     dropout: float = 0.0              # actor only, as in IQL (0.1 for Adroit/Robosuite)
     actor_schedule: str = "cosine"    # "cosine" (IQL's opt_decay_schedule) or "constant"
     scan_unroll: int = 1              # lax.scan unroll of update_chunk (a speed knob only)
+    compute_dtype: str = "float32"    # "bfloat16": dense layers in bf16, params/losses float32
 
     def __post_init__(self):
         object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
@@ -52,6 +53,9 @@ class IQLConfig:
                                     expected=">= 1")
         if not 0.0 <= self.dropout < 1.0:
             raise PrefMMTInputError("dropout out of range", field="dropout", expected="0 <= dropout < 1")
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            raise PrefMMTInputError(f"unknown compute dtype {self.compute_dtype!r}", field="compute_dtype",
+                                    expected=f"one of {sorted(COMPUTE_DTYPES)}")
 
 
 @struct.dataclass
@@ -120,15 +124,16 @@ class IQLState:
 def actor_def(config: IQLConfig, act_dim: int) -> NormalTanhPolicy:
     """IQL's actor as PT builds it: state-independent std, tanh on the mean only."""
     return NormalTanhPolicy(hidden_dims=config.hidden_dims, action_dim=act_dim, dropout=config.dropout,
-                            state_dependent_std=False, log_std_scale=1e-3, log_std_min=-5.0)
+                            state_dependent_std=False, log_std_scale=1e-3, log_std_min=-5.0,
+                            dtype=network_dtype(config.compute_dtype))
 
 
 def critic_def(config: IQLConfig) -> DoubleCritic:
-    return DoubleCritic(hidden_dims=config.hidden_dims)
+    return DoubleCritic(hidden_dims=config.hidden_dims, dtype=network_dtype(config.compute_dtype))
 
 
 def value_def(config: IQLConfig) -> ValueCritic:
-    return ValueCritic(hidden_dims=config.hidden_dims)
+    return ValueCritic(hidden_dims=config.hidden_dims, dtype=network_dtype(config.compute_dtype))
 
 
 def expectile_loss(diff: jax.Array, expectile) -> jax.Array:

@@ -13,11 +13,13 @@ learner never builds a distribution object inside `jit`:
 
 `params` is the module's 'params' collection (the inner dict), as in IQL's learner.
 Pass `dropout_key=` to run the network in training mode (dropout on); without it dropout is off.
+`dtype=jnp.bfloat16` computes the dense layers in bfloat16 (parameters and every output stay
+float32): on Hopper GPUs that halves the activation traffic of vmapped learners.
 """
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Any, Optional, Sequence
 
 import flax.linen as nn
 import jax
@@ -37,12 +39,13 @@ class MLP(nn.Module):
     hidden_dims: Sequence[int]
     activate_final: bool = False
     dropout: float = 0.0
+    dtype: Optional[Any] = None       # compute dtype of the dense layers (None: float32)
 
     @nn.compact
     def __call__(self, x, training: bool = False):
         n_layers = len(self.hidden_dims)
         for i, size in enumerate(self.hidden_dims):
-            x = nn.Dense(size, kernel_init=default_init())(x)
+            x = nn.Dense(size, kernel_init=default_init(), dtype=self.dtype)(x)
             if i + 1 < n_layers or self.activate_final:
                 x = nn.relu(x)
                 if self.dropout > 0.0:
@@ -54,11 +57,12 @@ class Critic(nn.Module):
     """Q(s, a): MLP on concat(s, a) with a scalar head."""
 
     hidden_dims: Sequence[int] = (256, 256)
+    dtype: Optional[Any] = None
 
     @nn.compact
     def __call__(self, observations, actions):
         x = jnp.concatenate([observations, actions], axis=-1)
-        return MLP((*self.hidden_dims, 1))(x).squeeze(-1)
+        return MLP((*self.hidden_dims, 1), dtype=self.dtype)(x).squeeze(-1).astype(jnp.float32)
 
 
 class DoubleCritic(nn.Module):
@@ -69,12 +73,13 @@ class DoubleCritic(nn.Module):
 
     hidden_dims: Sequence[int] = (256, 256)
     num_qs: int = 2
+    dtype: Optional[Any] = None
 
     @nn.compact
     def __call__(self, observations, actions):
         ensemble = nn.vmap(Critic, variable_axes={"params": 0}, split_rngs={"params": True},
                            in_axes=None, out_axes=0, axis_size=self.num_qs)
-        return ensemble(self.hidden_dims)(observations, actions)
+        return ensemble(self.hidden_dims, self.dtype)(observations, actions)
 
     @nn.nowrap
     def init_params(self, key, obs_dim: int, act_dim: int):
@@ -85,10 +90,11 @@ class ValueCritic(nn.Module):
     """V(s): MLP on s with a scalar head."""
 
     hidden_dims: Sequence[int] = (256, 256)
+    dtype: Optional[Any] = None
 
     @nn.compact
     def __call__(self, observations):
-        return MLP((*self.hidden_dims, 1))(observations).squeeze(-1)
+        return MLP((*self.hidden_dims, 1), dtype=self.dtype)(observations).squeeze(-1).astype(jnp.float32)
 
     @nn.nowrap
     def init_params(self, key, obs_dim: int):
@@ -135,14 +141,16 @@ class NormalTanhPolicy(_PolicyApply, nn.Module):
     log_std_scale: float = 1e-3
     log_std_min: float = -5.0
     log_std_max: float = 2.0
+    dtype: Optional[Any] = None
 
     @nn.compact
     def __call__(self, observations, training: bool = False):
-        """Returns (mean [.., A] already tanh'ed, log_std [.., A] clipped)."""
-        h = MLP(self.hidden_dims, activate_final=True, dropout=self.dropout)(observations, training)
-        mean = jnp.tanh(nn.Dense(self.action_dim, kernel_init=default_init())(h))
+        """Returns (mean [.., A] already tanh'ed, log_std [.., A] clipped), float32."""
+        h = MLP(self.hidden_dims, activate_final=True, dropout=self.dropout, dtype=self.dtype)(observations, training)
+        mean = jnp.tanh(nn.Dense(self.action_dim, kernel_init=default_init(), dtype=self.dtype)(h).astype(jnp.float32))
         if self.state_dependent_std:
-            log_std = nn.Dense(self.action_dim, kernel_init=default_init(self.log_std_scale))(h)
+            log_std = nn.Dense(self.action_dim, kernel_init=default_init(self.log_std_scale),
+                               dtype=self.dtype)(h).astype(jnp.float32)
         else:
             log_std = self.param("log_stds", nn.initializers.zeros, (self.action_dim,))
             log_std = jnp.broadcast_to(log_std, mean.shape)
@@ -186,13 +194,14 @@ class TanhGaussianPolicy(_PolicyApply, nn.Module):
     dropout: float = 0.0
     log_std_min: float = -10.0
     log_std_max: float = 2.0
+    dtype: Optional[Any] = None
 
     @nn.compact
     def __call__(self, observations, training: bool = False):
-        """Returns (pre-tanh mean, log_std), both [.., A]."""
-        h = MLP(self.hidden_dims, activate_final=True, dropout=self.dropout)(observations, training)
-        mean = nn.Dense(self.action_dim, kernel_init=default_init())(h)
-        log_std = nn.Dense(self.action_dim, kernel_init=default_init())(h)
+        """Returns (pre-tanh mean, log_std), both [.., A], float32."""
+        h = MLP(self.hidden_dims, activate_final=True, dropout=self.dropout, dtype=self.dtype)(observations, training)
+        mean = nn.Dense(self.action_dim, kernel_init=default_init(), dtype=self.dtype)(h).astype(jnp.float32)
+        log_std = nn.Dense(self.action_dim, kernel_init=default_init(), dtype=self.dtype)(h).astype(jnp.float32)
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 
     @nn.nowrap
@@ -220,10 +229,18 @@ class TanhGaussianPolicy(_PolicyApply, nn.Module):
         return jnp.tanh(mean)
 
 
+COMPUTE_DTYPES = {"float32": None, "bfloat16": jnp.bfloat16}
+
+
+def network_dtype(name: str):
+    """Config string -> the `dtype=` the networks take (None = float32)."""
+    return COMPUTE_DTYPES[name]
+
+
 def polyak(target_params, online_params, tau):
     """target <- tau * online + (1 - tau) * target (tau may be traced)."""
     return jax.tree_util.tree_map(lambda t, o: tau * o + (1.0 - tau) * t, target_params, online_params)
 
 
 __all__ = ["MLP", "Critic", "DoubleCritic", "ValueCritic", "NormalTanhPolicy", "TanhGaussianPolicy",
-           "default_init", "polyak"]
+           "default_init", "polyak", "network_dtype", "COMPUTE_DTYPES"]

@@ -25,7 +25,7 @@ from __future__ import annotations
 import functools
 import os
 import pickle
-from typing import Callable, Mapping, Optional
+from typing import Callable, Mapping, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -175,8 +175,7 @@ def _label(xp, reward_fn, obs, act, timestep, mask, label_mode, use_diff):
     return new.sum(axis=1) - prev.sum(axis=1)  # PT's use_diff + 'mean' compares sums
 
 
-@functools.partial(jax.jit, static_argnames=("chunk_size", "seq_len", "label_mode", "use_diff"))
-def _device_chunk(reward_fn, observations, actions, positions, start, *, chunk_size, seq_len,
+def _chunk_labels(reward_fn, observations, actions, positions, start, *, chunk_size, seq_len,
                   label_mode, use_diff):
     n = positions.shape[0]
     rows = jnp.minimum(start + jnp.arange(chunk_size), n - 1)  # the padded tail repeats row n-1
@@ -185,6 +184,19 @@ def _device_chunk(reward_fn, observations, actions, positions, start, *, chunk_s
     obs = jnp.take(observations, source, axis=0) * mask[..., None]
     act = jnp.take(actions, source, axis=0) * mask[..., None]
     return _label(jnp, reward_fn, obs, act, timestep, mask, label_mode, use_diff)
+
+
+_CHUNK_STATIC = ("chunk_size", "seq_len", "label_mode", "use_diff")
+_device_chunk = jax.jit(_chunk_labels, static_argnames=_CHUNK_STATIC)
+
+
+@functools.partial(jax.jit, static_argnames=("apply_fn",) + _CHUNK_STATIC)
+def _device_chunk_runs(apply_fn, params_stacked, observations, actions, positions, start, **static):
+    """One chunk of windows relabelled by R models of one config at once: [R, chunk_size]."""
+    def one(params):
+        return _chunk_labels(jax.tree_util.Partial(apply_fn, params), observations, actions, positions,
+                             start, **static)
+    return jax.vmap(one)(params_stacked)
 
 
 def _host_chunk(reward_fn, observations, actions, positions, start, chunk_size, seq_len, label_mode,
@@ -198,15 +210,8 @@ def _host_chunk(reward_fn, observations, actions, positions, start, chunk_size, 
     return _label(np, reward_fn, obs, act, timestep, mask, label_mode, use_diff)
 
 
-def relabel(qdata: Mapping[str, np.ndarray], reward_fn, seq_len: int = 25, label_mode: str = "last",
-            dones: Optional[np.ndarray] = None, chunk_size: int = 4096, use_diff: bool = False,
-            progress: bool = False) -> np.ndarray:
-    """New reward for every transition of a `qlearning_dataset` dict: float32 [N].
-
-    reward_fn: see the module doc (or a RewardModel / PT wrapper, adapted by `as_reward_fn`).
-    dones: PT's dones_float (computed from qdata when omitted). chunk_size: windows per call
-    (memory ~ chunk_size * seq_len * activations of the model).
-    """
+def _relabel_inputs(qdata, seq_len, label_mode, dones, use_diff):
+    """Validated (observations, actions, within-trajectory positions) of a relabel call."""
     if label_mode not in LABEL_MODES:
         raise PrefMMTInputError(f"unknown label_mode {label_mode!r}", field="label_mode",
                                 expected=f"one of {LABEL_MODES}")
@@ -219,12 +224,26 @@ def relabel(qdata: Mapping[str, np.ndarray], reward_fn, seq_len: int = 25, label
     if actions.shape[0] != n:
         raise PrefMMTInputError("observations and actions differ in length", field="actions",
                                 expected=f"{n} rows, got {actions.shape[0]}")
-    if n == 0:
-        return np.zeros(0, np.float32)
     dones = compute_dones_float(qdata) if dones is None else np.asarray(dones)
     if dones.shape != (n,):
         raise PrefMMTInputError("dones have the wrong shape", field="dones", expected=f"({n},)")
-    positions = trajectory_ids(dones)[1]
+    positions = trajectory_ids(dones)[1] if n else np.zeros(0, np.int64)
+    return observations, actions, positions
+
+
+def relabel(qdata: Mapping[str, np.ndarray], reward_fn, seq_len: int = 25, label_mode: str = "last",
+            dones: Optional[np.ndarray] = None, chunk_size: int = 4096, use_diff: bool = False,
+            progress: bool = False) -> np.ndarray:
+    """New reward for every transition of a `qlearning_dataset` dict: float32 [N].
+
+    reward_fn: see the module doc (or a RewardModel / PT wrapper, adapted by `as_reward_fn`).
+    dones: PT's dones_float (computed from qdata when omitted). chunk_size: windows per call
+    (memory ~ chunk_size * seq_len * activations of the model).
+    """
+    observations, actions, positions = _relabel_inputs(qdata, seq_len, label_mode, dones, use_diff)
+    n = observations.shape[0]
+    if n == 0:
+        return np.zeros(0, np.float32)
     reward_fn = as_reward_fn(reward_fn)
     starts = range(0, n, chunk_size)
     if progress:
@@ -243,6 +262,49 @@ def relabel(qdata: Mapping[str, np.ndarray], reward_fn, seq_len: int = 25, label
     out = [_device_chunk(reward_fn, obs_d, act_d, pos_d, jnp.int32(s), chunk_size=chunk_size,
                          seq_len=seq_len, label_mode=label_mode, use_diff=use_diff) for s in starts]
     return np.asarray(jnp.concatenate(out)[:n], np.float32)
+
+
+def relabel_runs(qdata: Mapping[str, np.ndarray], models: Sequence, seq_len: int = 25, label_mode: str = "last",
+                 dones: Optional[np.ndarray] = None, chunk_size: int = 4096, use_diff: bool = False,
+                 mr: bool = False, mesh=None, progress: bool = False) -> np.ndarray:
+    """`relabel` by R reward models of one config (seeds of a method) in one vmapped program: [R, N].
+
+    The models are the run axis of `prefmmt_jax.parallel`: their params are stacked, padded to
+    the mesh size and sharded over `mesh` (default every device); the dataset is replicated.
+    `mr=True` is PT's MR path (each transition alone), as `relabel_transitions`."""
+    from prefmmt_jax import parallel as par
+
+    models = list(models)
+    if not models:
+        raise PrefMMTInputError("no reward models to relabel with", field="models", expected=">= 1 RewardModel")
+    first = models[0]
+    for i, m in enumerate(models):
+        if not all(hasattr(m, a) for a in ("config", "params", "obs_dim", "act_dim")):
+            raise PrefMMTInputError(f"model {i} is not a RewardModel", field="models",
+                                    expected="RewardModel objects (load_reward_model)")
+        if (m.config, m.obs_dim, m.act_dim) != (first.config, first.obs_dim, first.act_dim):
+            raise PrefMMTInputError(f"model {i} differs in config or dims from model 0", field="models",
+                                    expected="one config and obs/act dims for all models")
+    if mr:
+        seq_len, label_mode = 1, "last"
+        dones = np.ones(len(qdata["observations"]), np.float32)
+    observations, actions, positions = _relabel_inputs(qdata, seq_len, label_mode, dones, use_diff)
+    n = observations.shape[0]
+    if n == 0:
+        return np.zeros((len(models), 0), np.float32)
+    mesh = par.run_mesh() if mesh is None else mesh
+    params = jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *[m.params for m in models])
+    params, n_real = par.pad_runs(params, par.mesh_size(mesh))
+    params = par.shard_runs(params, mesh)
+    obs_d, act_d, pos_d = par.replicate((observations, actions, positions.astype(np.int32)), mesh)
+    apply_fn = _reward_model_apply(first.config, int(first.obs_dim), int(first.act_dim))
+    starts = range(0, n, chunk_size)
+    if progress:
+        from tqdm.auto import tqdm
+        starts = tqdm(starts, desc=f"relabel x{n_real}", unit="chunk")
+    out = [_device_chunk_runs(apply_fn, params, obs_d, act_d, pos_d, jnp.int32(s), chunk_size=chunk_size,
+                              seq_len=seq_len, label_mode=label_mode, use_diff=use_diff) for s in starts]
+    return np.asarray(par.unpad(jnp.concatenate(out, axis=1), n_real)[:, :n], np.float32)
 
 
 def relabel_transitions(qdata: Mapping[str, np.ndarray], reward_fn, chunk_size: int = 4096,
@@ -346,10 +408,7 @@ def relabel_and_normalize(qdata: Mapping[str, np.ndarray], reward_model, task: s
 
     Like PT, the model sees the IQL-clipped actions (+-(1 - 1e-5), clipped before relabelling in
     `D4RLDataset`); `action_clip=None` keeps them as given."""
-    dones = compute_dones_float(qdata)
-    if action_clip is not None:
-        qdata = dict(qdata, actions=np.clip(np.asarray(qdata["actions"], np.float32), -action_clip, action_clip))
-    domain = task_domain(task) if domain is None else domain
+    qdata, dones, domain = _normalize_inputs(qdata, task, action_clip, domain)
     if reward_model is None:
         return normalize_task_rewards(qdata["rewards"], dones, domain)
     horizon = task_horizon(task) if horizon is None else int(horizon)
@@ -359,3 +418,24 @@ def relabel_and_normalize(qdata: Mapping[str, np.ndarray], reward_model, task: s
         rewards = relabel(qdata, reward_model, seq_len=seq_len, label_mode=label_mode, dones=dones,
                           chunk_size=chunk_size, progress=progress)
     return normalize_rewards(rewards, dones, domain, horizon)
+
+
+def _normalize_inputs(qdata, task, action_clip, domain):
+    """PT's reward path inputs: (qdata with IQL-clipped actions, dones_float, domain)."""
+    dones = compute_dones_float(qdata)
+    if action_clip is not None:
+        qdata = dict(qdata, actions=np.clip(np.asarray(qdata["actions"], np.float32), -action_clip, action_clip))
+    return qdata, dones, (task_domain(task) if domain is None else domain)
+
+
+def relabel_and_normalize_runs(qdata: Mapping[str, np.ndarray], models: Sequence, task: str, *,
+                               seq_len: int = 25, label_mode: str = "last", mr: bool = False,
+                               horizon: Optional[int] = None, domain: Optional[str] = None,
+                               action_clip: Optional[float] = IQL_ACTION_CLIP, chunk_size: int = 4096,
+                               mesh=None, progress: bool = False) -> np.ndarray:
+    """`relabel_and_normalize` for R models of one config at once (`relabel_runs`): [R, N]."""
+    qdata, dones, domain = _normalize_inputs(qdata, task, action_clip, domain)
+    horizon = task_horizon(task) if horizon is None else int(horizon)
+    rewards = relabel_runs(qdata, models, seq_len=seq_len, label_mode=label_mode, dones=None if mr else dones,
+                           chunk_size=chunk_size, mr=mr, mesh=mesh, progress=progress)
+    return np.stack([normalize_rewards(r, dones, domain, horizon) for r in rewards])

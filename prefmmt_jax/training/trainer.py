@@ -422,17 +422,28 @@ def fit(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHparams, train_p
 
 def fit_many_seeds(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHparams, train_pairs: dict,
                    eval_pairs: dict | None = None, *, seeds: Sequence[int] = (0,),
-                   progress: bool = True) -> FitResult:
-    """`fit` for several seeds (and per-seed hparams) in one vmapped program. No checkpoints."""
+                   progress: bool = True, mesh=None) -> FitResult:
+    """`fit` for several seeds (and per-seed hparams) in one vmapped program. No checkpoints.
+
+    The seed axis is the run axis of `prefmmt_jax.parallel`: it is padded to a multiple of the
+    mesh size and sharded over `mesh` (default: every device; one device runs unchanged), the
+    pairs are replicated, and the padding is dropped from the result."""
+    from prefmmt_jax import parallel as par
+
     train_pairs = prepare_pairs(train_pairs, source="train pairs")
     eval_pairs = prepare_pairs(eval_pairs, source="held-out pairs") if eval_pairs is not None else None
     obs_dim = int(train_pairs["observations"].shape[-1])
     act_dim = int(train_pairs["actions"].shape[-1])
     n_runs = len(seeds)
-    state = init_many(model_cfg, train_cfg, hparams, obs_dim, act_dim, seeds)
+    mesh = par.run_mesh() if mesh is None else mesh
+    state, _ = par.pad_runs(init_many(model_cfg, train_cfg, hparams, obs_dim, act_dim, seeds), par.mesh_size(mesh))
+    state = par.shard_runs(state, mesh)
+    train_pairs = par.replicate(train_pairs, mesh)
+    eval_pairs = par.replicate(eval_pairs, mesh) if eval_pairs is not None else None
+    n_padded = int(state.step.shape[0])
     best_params = state.params
-    best_loss = np.full(n_runs, np.inf)
-    best_epoch = np.zeros(n_runs, np.int64)
+    best_loss = np.full(n_padded, np.inf)
+    best_epoch = np.zeros(n_padded, np.int64)
     history: list[list[dict]] = [[] for _ in range(n_runs)]
     done = 0
     bar = _progress(train_cfg.n_epochs, 0, progress, f"{model_api.model_name(model_cfg)} x{n_runs} seeds")
@@ -442,17 +453,19 @@ def fit_many_seeds(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHpara
             bar.update(event - done)
             done = event
             held = evaluate_many(state, eval_pairs) if eval_pairs is not None else None
+            train_metrics, held = jax.device_get((train_metrics, held))
             selection = np.asarray(held["loss"] if held is not None else train_metrics["loss"])
             improved = selection < best_loss
             best_loss = np.where(improved, selection, best_loss)
             best_epoch = np.where(improved, event, best_epoch)
-            mask = jnp.asarray(improved)
+            mask = par.shard_runs(jnp.asarray(improved), mesh)
             best_params = jax.tree_util.tree_map(
                 lambda new, old: jnp.where(mask.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
                 state.params, best_params)
-            lr = np.asarray(_learning_rate_many(state))
+            lr = np.asarray(jax.device_get(_learning_rate_many(state)))
+            steps = np.asarray(jax.device_get(state.step))
             for r in range(n_runs):
-                row = {"epoch": event, "step": int(state.step[r]), "lr": float(lr[r]),
+                row = {"epoch": event, "step": int(steps[r]), "lr": float(lr[r]),
                        "train_loss": float(train_metrics["loss"][r]),
                        "train_acc": float(train_metrics["accuracy"][r])}
                 if held is not None:
@@ -461,4 +474,5 @@ def fit_many_seeds(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHpara
                 history[r].append(row)
     finally:
         bar.close()
-    return FitResult(state, best_params, best_epoch, best_loss, history)
+    state, best_params = par.unpad((state, best_params), n_runs)
+    return FitResult(state, best_params, best_epoch[:n_runs], best_loss[:n_runs], history)
