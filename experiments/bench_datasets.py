@@ -14,8 +14,6 @@ import json
 import os
 import tempfile
 import time
-
-import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run from a checkout

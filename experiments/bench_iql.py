@@ -102,9 +102,9 @@ def bench_learner(name, module, make_config, hparams, data, obs_dim, act_dim, n_
         n_vm = max(1, n_steps // 4)
         try:
             keys = jax.random.split(jax.random.PRNGKey(1), n_runs)
-            states = module.init_runs(keys, hparams, config, obs_dim, act_dim)
-            (states, _), compile_s = timed(lambda: module.update_runs(states, data, n_vm))
-            (states, _), run_s = timed(lambda: module.update_runs(states, data, n_vm))
+            fresh = module.init_runs(keys, hparams, config, obs_dim, act_dim)
+            (warm, _), compile_s = timed(lambda: module.update_runs(fresh, data, n_vm))
+            (_, _), run_s = timed(lambda: module.update_runs(warm, data, n_vm))
         except Exception as err:  # e.g. out of device memory at 256 runs: report and go on
             res[f"vmap{n_runs}_error"] = f"{type(err).__name__}: {str(err)[:200]}"
             print(f"[{name}] vmapped x{n_runs} failed: {res[f'vmap{n_runs}_error']}", flush=True)
@@ -114,7 +114,6 @@ def bench_learner(name, module, make_config, hparams, data, obs_dim, act_dim, n_
         res[f"vmap{n_runs}_vs_one_seed"] = rate / best
         print(f"[{name}] vmapped x{n_runs} ({n_vm} updates): {rate:.0f} agent-updates/s, "
               f"x{rate / best:.1f} vs one fused seed (compile {compile_s:.1f}s)", flush=True)
-        del states
     return res
 
 

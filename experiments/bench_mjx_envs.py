@@ -167,9 +167,8 @@ def main(argv=None):
     if args.compile_cache:
         jax.config.update("jax_compilation_cache_dir", args.compile_cache)
     if args.impl == "warp":
-        try:
-            import warp  # noqa: F401
-        except ImportError:
+        import importlib.util
+        if importlib.util.find_spec("warp") is None:
             print(json.dumps({"error": "--impl warp needs the warp-lang package (not installed)"}))
             return 2
     device = str(jax.devices()[0])

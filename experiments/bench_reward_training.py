@@ -7,7 +7,9 @@ README's batch; 100 pairs = "100 queries", one step per epoch) this times, in th
 It prints ms/step, steps/s, the fused/baseline ratio, compile times and the projected wall time of
 10k PrefMMT steps with 100 queries (the paper's setting: 10 000 epochs x 1 step; target <= 30 s on
 an H100). `--dtypes float32,bfloat16` also times bfloat16 compute (float32 params); the per-step
-baseline is measured with the first dtype only. `--quick`: tiny models on CPU.
+baseline is measured with the first dtype only. `--quick`: tiny models on CPU. Dropout masks are
+drawn with JAX's default PRNG; `JAX_DEFAULT_PRNG_IMPL=rbg` in the environment times the cheaper
+RBG generator (other random numbers, same determinism).
 
     python experiments/bench_reward_training.py            # GPU, published sizes
     python experiments/bench_reward_training.py --quick    # CPU smoke run
@@ -116,6 +118,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--act_dim", type=int, default=6)
     parser.add_argument("--steps", type=int, default=300, help="timed fused steps")
     parser.add_argument("--baseline_steps", type=int, default=100, help="timed per-step-loop steps")
+    parser.add_argument("--skip_baseline", action="store_true", help="time the fused path only")
     parser.add_argument("--dtypes", default="float32",
                         help="comma-separated compute dtypes (float32, bfloat16; params stay float32)")
     args = parser.parse_args(argv)
@@ -125,13 +128,14 @@ def main(argv=None) -> dict:
         args.batch_size = 16 if args.batch_size == 256 else args.batch_size
 
     device = jax.devices()[0]
-    print(f"device: {device.platform} {device.device_kind}; jax {jax.__version__}", flush=True)
+    prng = jax.config.jax_default_prng_impl
+    print(f"device: {device.platform} {device.device_kind}; jax {jax.__version__}; PRNG {prng}", flush=True)
     rows = []
     dtypes = args.dtypes.split(",")
     for name in args.models.split(","):
         for n_pairs in (int(p) for p in args.pairs.split(",")):
             for dtype in dtypes:
-                row = bench_one(name, n_pairs, dtype, dtype == dtypes[0], args)
+                row = bench_one(name, n_pairs, dtype, dtype == dtypes[0] and not args.skip_baseline, args)
                 rows.append(row)
                 line = (f"{name:8s} {row['dtype']:8s} pairs {n_pairs:4d} (batch {row['batch']}, T {row['T']}): "
                         f"fused {row['fused_ms_per_step']:8.2f} ms/step ({row['fused_steps_per_s']:7.1f} steps/s)"
@@ -141,7 +145,7 @@ def main(argv=None) -> dict:
                              f"{row['step_compile_s']:.1f}s) | ratio {row['ratio_fused_over_baseline']:.2f}x")
                 print(line, flush=True)
     result = {"bench": "reward_training", "device": f"{device.platform}:{device.device_kind}",
-              "jax": jax.__version__, "quick": args.quick, "dtypes": dtypes, "rows": rows}
+              "jax": jax.__version__, "prng": prng, "quick": args.quick, "dtypes": dtypes, "rows": rows}
     fewest = min(int(p) for p in args.pairs.split(","))
     target = [r for r in rows if r["model"] == "PrefMMT" and r["pairs"] == fewest]
     if target:

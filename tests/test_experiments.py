@@ -10,7 +10,7 @@ from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.experiments import config as tcfg
 from prefmmt_jax.experiments import render
 from prefmmt_jax.experiments.paper_table1 import PAPER_AVERAGES, PAPER_TABLE1
-from prefmmt_jax.experiments.records import ResultRecord, ResultStore, RunResult, make_record
+from prefmmt_jax.experiments.records import ResultStore, RunResult, make_record
 from prefmmt_jax.experiments.runner import Stages, TaskData, checkpoint_dir, run_table1
 
 

@@ -22,7 +22,6 @@ USE_MJX = os.environ.get("PREFMMT_TEST_MJX") == "1"
 
 
 def _toy_factory(task, episode_length):
-    from prefmmt_jax.envs.wrappers import EpisodeLimit
     from test_sac import PointMass
 
     class LongPointMass(PointMass):  # the recipe's episode_length replaces the point mass's 40
