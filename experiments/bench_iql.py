@@ -121,7 +121,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="tiny CPU smoke run")
     parser.add_argument("--steps", type=int, default=None, help="updates per fused chunk")
-    parser.add_argument("--runs", default=None, help="comma-separated vmapped run counts")
+    parser.add_argument("--runs", default=None, help="comma-separated vmapped run counts ('none': skip)")
     parser.add_argument("--unrolls", default=None, help="comma-separated lax.scan unrolls to try")
     parser.add_argument("--skip_cpl", action="store_true")
     parser.add_argument("--dtypes", default="float32",
@@ -136,9 +136,13 @@ def main(argv=None):
         n_steps, n_loop, runs, unrolls = 5000, 1000, [8, 64, 256], [1, 4]
         iql_n, hidden, cpl_hidden, cpl_n, cpl_t = 1_000_000, (256, 256), (512, 512), 100, 100
     n_steps = args.steps or n_steps
-    runs = [int(r) for r in args.runs.split(",")] if args.runs else runs
+    if args.runs == "none":
+        runs = []
+    elif args.runs:
+        runs = [int(r) for r in args.runs.split(",")]
     unrolls = [int(u) for u in args.unrolls.split(",")] if args.unrolls else unrolls
-    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
+    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
+          f"PRNG {jax.config.jax_default_prng_impl}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}", flush=True)
 
     dtypes = args.dtypes.split(",")
     results = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(), "quick": args.quick}
