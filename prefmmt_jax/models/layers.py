@@ -151,6 +151,13 @@ def per_step_head(hidden, hidden_dim: int, dtype, name_prefix: str = "head"):
     return x[..., 0].astype(jnp.float32)
 
 
+def prepared_inputs(module, observations, actions, timesteps, mask):
+    """The shared prologue of every reward model: check the call signature's shapes against the
+    module's `config.name` / `obs_dim` / `act_dim`, then zero the padded steps. Returns (obs, act)."""
+    check_inputs(module.config.name, module.obs_dim, module.act_dim, observations, actions, timesteps, mask)
+    return masked_inputs(observations, actions, mask)
+
+
 def check_inputs(model: str, obs_dim: int, act_dim: int, observations, actions, timesteps, mask) -> None:
     """Static shape checks (at trace time) for the shared call signature."""
     def fail(field, expected, got):

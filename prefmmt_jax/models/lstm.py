@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from prefmmt_jax.models.config import LSTMConfig
-from prefmmt_jax.models.layers import check_inputs, masked_inputs
+from prefmmt_jax.models.layers import prepared_inputs
 
 
 class _MaskedLSTMStep(nn.Module):
@@ -48,8 +48,7 @@ class LSTMReward(nn.Module):
     @nn.compact
     def __call__(self, observations, actions, timesteps, mask, train: bool = False):
         cfg, dtype = self.config, self.config.compute_dtype
-        check_inputs(cfg.name, self.obs_dim, self.act_dim, observations, actions, timesteps, mask)
-        observations, actions = masked_inputs(observations, actions, mask)
+        observations, actions = prepared_inputs(self, observations, actions, timesteps, mask)
         x = jnp.concatenate([observations, actions], axis=-1)
         for layer, width in enumerate(cfg.embed_dims):
             x = nn.relu(nn.Dense(width, dtype=dtype, name=f"embed_{layer}")(x))

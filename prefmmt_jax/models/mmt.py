@@ -25,7 +25,7 @@ import flax.linen as nn
 
 from prefmmt_jax.models.config import MMTConfig
 from prefmmt_jax.models.layers import (CausalTransformer, FeedForward, MultiHeadAttention, causal_allowed,
-                                       check_inputs, masked_inputs, per_step_head, timestep_embedding)
+                                       per_step_head, prepared_inputs, timestep_embedding)
 
 
 class CrossModalLayer(nn.Module):
@@ -94,8 +94,7 @@ class MultimodalRewardTransformer(nn.Module):
     @nn.compact
     def __call__(self, observations, actions, timesteps, mask, train: bool = False):
         cfg, dtype = self.config, self.config.compute_dtype
-        check_inputs(cfg.name, self.obs_dim, self.act_dim, observations, actions, timesteps, mask)
-        observations, actions = masked_inputs(observations, actions, mask)
+        observations, actions = prepared_inputs(self, observations, actions, timesteps, mask)
         allowed = causal_allowed(mask)
         time = timestep_embedding(cfg, timesteps)
 

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from prefmmt_jax.models.config import MRConfig
-from prefmmt_jax.models.layers import check_inputs, masked_inputs
+from prefmmt_jax.models.layers import prepared_inputs
 
 
 class MarkovianReward(nn.Module):
@@ -23,8 +23,7 @@ class MarkovianReward(nn.Module):
     @nn.compact
     def __call__(self, observations, actions, timesteps, mask, train: bool = False):
         cfg, dtype = self.config, self.config.compute_dtype
-        check_inputs(cfg.name, self.obs_dim, self.act_dim, observations, actions, timesteps, mask)
-        observations, actions = masked_inputs(observations, actions, mask)
+        observations, actions = prepared_inputs(self, observations, actions, timesteps, mask)
         x = jnp.concatenate([observations, actions], axis=-1)
         for layer, width in enumerate(cfg.hidden_dims):
             x = nn.relu(nn.Dense(width, dtype=dtype, name=f"hidden_{layer}")(x))

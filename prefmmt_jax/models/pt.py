@@ -21,8 +21,8 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from prefmmt_jax.models.config import PTConfig
-from prefmmt_jax.models.layers import (CausalTransformer, attention_weights, causal_allowed, check_inputs,
-                                       key_padding_allowed, masked_inputs, per_step_head, timestep_embedding)
+from prefmmt_jax.models.layers import (CausalTransformer, attention_weights, causal_allowed, key_padding_allowed,
+                                       per_step_head, prepared_inputs, timestep_embedding)
 
 
 class PreferenceTransformer(nn.Module):
@@ -33,9 +33,8 @@ class PreferenceTransformer(nn.Module):
     @nn.compact
     def __call__(self, observations, actions, timesteps, mask, train: bool = False):
         cfg, dtype = self.config, self.config.compute_dtype
-        check_inputs(cfg.name, self.obs_dim, self.act_dim, observations, actions, timesteps, mask)
+        observations, actions = prepared_inputs(self, observations, actions, timesteps, mask)
         batch, length = mask.shape
-        observations, actions = masked_inputs(observations, actions, mask)
         time = timestep_embedding(cfg, timesteps)
         embd_state = nn.Dense(cfg.embed_dim, dtype=dtype, name="state_embedding")(observations) + time
         embd_action = nn.Dense(cfg.embed_dim, dtype=dtype, name="action_embedding")(actions) + time
