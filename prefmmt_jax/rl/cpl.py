@@ -32,7 +32,7 @@ import optax
 
 from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.rl.iql import NetState, drive_chunks
-from prefmmt_jax.rl.networks import COMPUTE_DTYPES, NormalTanhPolicy, network_dtype
+from prefmmt_jax.rl.networks import NormalTanhPolicy, check_network_settings, network_dtype
 
 PAIR_KEYS = ("observations", "actions", "observations_2", "actions_2", "labels")
 PHASES = ("cpl", "bc")
@@ -57,11 +57,7 @@ class CPLConfig:
         if self.batch_size < 1 or self.max_steps < 1 or self.warmup_steps < 0 or self.bc_steps < 0:
             raise PrefMMTInputError("bad counts", field="batch_size/max_steps/warmup_steps/bc_steps",
                                     expected="batch_size, max_steps >= 1; warmup_steps, bc_steps >= 0")
-        if not 0.0 <= self.dropout < 1.0:
-            raise PrefMMTInputError("dropout out of range", field="dropout", expected="0 <= dropout < 1")
-        if self.compute_dtype not in COMPUTE_DTYPES:
-            raise PrefMMTInputError(f"unknown compute dtype {self.compute_dtype!r}", field="compute_dtype",
-                                    expected=f"one of {sorted(COMPUTE_DTYPES)}")
+        check_network_settings(self.dropout, self.compute_dtype)
 
 
 @struct.dataclass

@@ -25,7 +25,8 @@ import numpy as np
 import optax
 
 from prefmmt_jax.errors import PrefMMTInputError
-from prefmmt_jax.rl.networks import COMPUTE_DTYPES, DoubleCritic, NormalTanhPolicy, ValueCritic, network_dtype, polyak
+from prefmmt_jax.rl.networks import (DoubleCritic, NormalTanhPolicy, ValueCritic, check_network_settings, network_dtype,
+                                     polyak)
 from prefmmt_jax.rl.replay import dataset_size, sample_batch
 
 AWR_WEIGHT_CLIP = 100.0
@@ -51,11 +52,7 @@ class IQLConfig:
         if self.batch_size < 1 or self.max_steps < 1 or self.scan_unroll < 1:
             raise PrefMMTInputError("counts must be positive", field="batch_size/max_steps/scan_unroll",
                                     expected=">= 1")
-        if not 0.0 <= self.dropout < 1.0:
-            raise PrefMMTInputError("dropout out of range", field="dropout", expected="0 <= dropout < 1")
-        if self.compute_dtype not in COMPUTE_DTYPES:
-            raise PrefMMTInputError(f"unknown compute dtype {self.compute_dtype!r}", field="compute_dtype",
-                                    expected=f"one of {sorted(COMPUTE_DTYPES)}")
+        check_network_settings(self.dropout, self.compute_dtype)
 
 
 @struct.dataclass

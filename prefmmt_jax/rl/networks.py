@@ -232,6 +232,17 @@ class TanhGaussianPolicy(_PolicyApply, nn.Module):
 COMPUTE_DTYPES = {"float32": None, "bfloat16": jnp.bfloat16}
 
 
+def check_network_settings(dropout: float, compute_dtype: str) -> None:
+    """The network fields every learner config shares, validated in one place."""
+    from prefmmt_jax.errors import PrefMMTInputError
+
+    if not 0.0 <= dropout < 1.0:
+        raise PrefMMTInputError("dropout out of range", field="dropout", expected="0 <= dropout < 1")
+    if compute_dtype not in COMPUTE_DTYPES:
+        raise PrefMMTInputError(f"unknown compute dtype {compute_dtype!r}", field="compute_dtype",
+                                expected=f"one of {sorted(COMPUTE_DTYPES)}")
+
+
 def network_dtype(name: str):
     """Config string -> the `dtype=` the networks take (None = float32)."""
     return COMPUTE_DTYPES[name]
@@ -243,4 +254,4 @@ def polyak(target_params, online_params, tau):
 
 
 __all__ = ["MLP", "Critic", "DoubleCritic", "ValueCritic", "NormalTanhPolicy", "TanhGaussianPolicy",
-           "default_init", "polyak", "network_dtype", "COMPUTE_DTYPES"]
+           "default_init", "polyak", "network_dtype", "check_network_settings", "COMPUTE_DTYPES"]
