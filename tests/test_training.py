@@ -287,6 +287,18 @@ def test_reward_model_save_load_matches_apply(tmp_path):
         load_reward_model(str(tmp_path / "nothing"))
 
 
+def test_reward_model_saves_and_loads_through_relative_paths(tmp_path, monkeypatch):
+    """The Table 1 runner's results dir is relative by default (`results/`); orbax wants absolute paths."""
+    cfg, pairs = _mr_setup()
+    state = trainer.init_state_jit(MR_CFG, cfg, default_hparams("MR"), 3, 2, trainer.as_raw_key(2))
+    monkeypatch.chdir(tmp_path)
+    ckpt.save_reward_model(os.path.join("results", "rm"), MR_CFG, state.params, 3, 2, query_len=5)
+    model = load_reward_model(os.path.join("results", "rm"))
+    assert leaves_equal(model.params, state.params)
+    saved = ckpt.save_checkpoint("ckpts", state, history=[], best_loss=1.0, best_epoch=0)
+    assert leaves_equal(ckpt.load_checkpoint(os.path.relpath(saved)).state, state)
+
+
 def test_fit_many_seeds_matches_single_runs_and_sweeps_lr():
     cfg = default_train_config("MR", batch_size=4, n_epochs=4, query_len=5, num_query=10, eval_every=2)
     train, held = random_pairs(10, 5, seed=1), random_pairs(6, 5, seed=2)

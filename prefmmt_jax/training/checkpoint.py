@@ -102,7 +102,7 @@ def _read_meta(path: str, expected_format: str | tuple) -> dict:
 
 
 def _read_leaves(path: str, count: int) -> list[np.ndarray]:
-    arrays_path = os.path.join(path, ARRAYS_DIR)
+    arrays_path = os.path.abspath(os.path.join(path, ARRAYS_DIR))  # orbax refuses relative paths
     names = [f"leaf_{i:05d}" for i in range(count)]
     restore_args = {name: ocp.RestoreArgs(restore_type=np.ndarray) for name in names}
     try:
