@@ -213,6 +213,10 @@ def test_table_renders_with_paper_numbers_domain_averages_and_best_marks():
     assert "**42.00 ± 2.00** (84.40 ± 2.45)" in hop_line          # ours bold, paper beside
     assert "100.00 ± 0.00 (58.25 ± 17.35)" in hop_line
     assert "– (51.12 ± 8.23)" in hop_line                          # no run of ours: paper still shown
+    # terminal summary: the best mark sits on its own number (not in the gap after the previous cell)
+    summary = render.render_summary(rows).splitlines()
+    hop_sum = [l for l in summary if l.startswith("hopper-medium-replay")][0]
+    assert "*42.0± 2.0 ( 84.4)" in hop_sum and hop_sum.count("*") == 1
     assert "Data source per task" in md and "hopper-medium-replay: generated" in md
     csv_text = render.render_csv(rows)
     header = csv_text.splitlines()[0].split(",")

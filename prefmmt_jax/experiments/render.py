@@ -207,10 +207,11 @@ def render_summary(rows: list[Row], methods=METHODS) -> str:
         for m in methods:
             c = r.cells.get(m)
             p = r.paper.get(m)
-            s = (f"{c.mean:6.1f}±{c.std:4.1f}" if c else "     –    ") + (f" ({p[0]:5.1f})" if p else "        ")
-            cells.append(("*" if m in r.best else " ") + f"{s:>21}")
+            mark = "*" if m in r.best else ""
+            s = (f"{mark}{c.mean:.1f}±{c.std:4.1f}" if c else "–") + (f" ({p[0]:5.1f})" if p else "        ")
+            cells.append(f"{s:>22}")   # the marker sits on its own number, never in the gap
         lines.append(" ".join([f"{n:<{w0}}"] + cells))
-    lines.append("* best preference method of the row (ours); (paper mean)")
+    lines.append("*score: best preference method of the row (ours); (paper mean)")
     return "\n".join(lines)
 
 
