@@ -2,7 +2,8 @@
 
 - `losses`: `segment_score`, `bt_loss`, `bt_accuracy`;
 - `config`: static `RewardTrainConfig`, traced `RewardHparams`, per-model defaults, PT's schedule;
-- `trainer`: `init_state`, `train_epoch` / `train_epochs` (`lax.scan`), `evaluate`, `fit`, `fit_many_seeds`;
+- `state`: `RewardTrainState`, `init_state`, the optimizer with traced hyper-parameters;
+- `trainer`: `train_epoch` / `train_epochs` (`lax.scan`), `evaluate`, `fit`, `fit_many_seeds`;
 - `checkpoint`: orbax arrays + JSON configs (`save_checkpoint`, `load_checkpoint`, `latest_checkpoint`);
 - `reward_model`: `RewardModel`, `load_reward_model` (no pickle).
 """

@@ -152,7 +152,7 @@ class RestoredCheckpoint:
 
 
 def _state_template(model_cfg, train_cfg, hparams, obs_dim, act_dim):
-    from prefmmt_jax.training.trainer import init_state
+    from prefmmt_jax.training.state import init_state
     return jax.eval_shape(lambda: init_state(model_cfg, train_cfg, hparams, obs_dim, act_dim, 0))
 
 
