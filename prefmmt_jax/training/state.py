@@ -50,7 +50,8 @@ def make_optimizer(train_cfg: RewardTrainConfig) -> optax.GradientTransformation
     return optax.inject_hyperparams(optax.adam)(learning_rate=jnp.float32(0.0))
 
 
-def _set_hyperparams(opt_state, train_cfg: RewardTrainConfig, hparams: RewardHparams, step):
+def set_hyperparams(opt_state, train_cfg: RewardTrainConfig, hparams: RewardHparams, step):
+    """The optimizer state with this update's learning rate (schedule at `step`) and weight decay."""
     hyper = dict(opt_state.hyperparams)
     hyper["learning_rate"] = (jnp.asarray(hparams.lr, jnp.float32)
                               * lr_multiplier(step, train_cfg, hparams)).astype(jnp.float32)
@@ -82,7 +83,7 @@ def init_state(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHparams, 
                                 field="model", expected="variables == {'params': ...}")
     params = variables["params"]
     hparams = hparams.as_arrays()
-    opt_state = _set_hyperparams(make_optimizer(train_cfg).init(params), train_cfg, hparams, 0)
+    opt_state = set_hyperparams(make_optimizer(train_cfg).init(params), train_cfg, hparams, 0)
     return RewardTrainState(params=params, opt_state=opt_state, key=state_key,
                             step=jnp.zeros((), jnp.int32), epoch=jnp.zeros((), jnp.int32),
                             hparams=hparams, model_cfg=model_cfg, train_cfg=train_cfg,

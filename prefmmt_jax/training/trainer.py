@@ -32,8 +32,8 @@ from prefmmt_jax.training import model_api
 from prefmmt_jax.training.config import RewardHparams, RewardTrainConfig
 from prefmmt_jax.training.losses import bt_accuracy, bt_pair_losses, segment_score
 # the state lives in its own module (checkpoint.py imports it too); its names stay reachable here
-from prefmmt_jax.training.state import (RewardTrainState, _set_hyperparams, as_raw_key, init_state,
-                                        learning_rate, make_optimizer)
+from prefmmt_jax.training.state import (RewardTrainState, as_raw_key, init_state, learning_rate,
+                                        make_optimizer, set_hyperparams)
 
 PAIR_KEYS = ("observations", "actions", "observations_2", "actions_2", "timestep_1", "timestep_2", "labels")
 
@@ -119,7 +119,7 @@ def _update(state: RewardTrainState, params, opt_state, step, batch, weights, dr
         return (losses * weights).sum() / jnp.maximum(weights.sum(), 1.0), scores
 
     (_, scores), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-    opt_state = _set_hyperparams(opt_state, state.train_cfg, state.hparams, step)
+    opt_state = set_hyperparams(opt_state, state.train_cfg, state.hparams, step)
     updates, opt_state = make_optimizer(state.train_cfg).update(grads, opt_state, params)
     params = optax.apply_updates(params, updates)
     return params, opt_state, _metric_sums(jax.lax.stop_gradient(scores), batch["labels"], weights)
