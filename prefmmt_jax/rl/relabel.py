@@ -436,6 +436,6 @@ def relabel_and_normalize_runs(qdata: Mapping[str, np.ndarray], models: Sequence
     """`relabel_and_normalize` for R models of one config at once (`relabel_runs`): [R, N]."""
     qdata, dones, domain = _normalize_inputs(qdata, task, action_clip, domain)
     horizon = task_horizon(task) if horizon is None else int(horizon)
-    rewards = relabel_runs(qdata, models, seq_len=seq_len, label_mode=label_mode, dones=None if mr else dones,
+    rewards = relabel_runs(qdata, models, seq_len=seq_len, label_mode=label_mode, dones=dones,
                            chunk_size=chunk_size, mr=mr, mesh=mesh, progress=progress)
     return np.stack([normalize_rewards(r, dones, domain, horizon) for r in rewards])
