@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import jax
@@ -48,7 +49,7 @@ def _block(tree):
 
 def bench_one(name: str, n_pairs: int, dtype: str, with_baseline: bool, args) -> dict:
     preset = "tiny" if args.quick else "paper"
-    model_cfg = get_config(name, preset, dtype=dtype)
+    model_cfg = get_config(name, preset, dtype=dtype, **args.overrides)
     host_pairs = synthetic_pairs(n_pairs, args.query_len, args.obs_dim, args.act_dim)
     pairs = trainer.prepare_pairs(host_pairs)
     train_cfg = default_train_config(name, batch_size=args.batch_size, n_epochs=10000, query_len=args.query_len,
@@ -121,7 +122,10 @@ def main(argv=None) -> dict:
     parser.add_argument("--skip_baseline", action="store_true", help="time the fused path only")
     parser.add_argument("--dtypes", default="float32",
                         help="comma-separated compute dtypes (float32, bfloat16; params stay float32)")
+    parser.add_argument("--set", default="", metavar="FIELD=VALUE,...",
+                        help="model-config overrides for a diagnostic row, e.g. attn_dropout=0,resid_dropout=0")
     args = parser.parse_args(argv)
+    args.overrides = {k: float(v) for k, v in (item.split("=", 1) for item in args.set.split(",") if item)}
     if args.quick:
         args.query_len, args.steps, args.baseline_steps = 10, 20, 10
         args.pairs = "16" if args.pairs == "256,100" else args.pairs
@@ -129,7 +133,8 @@ def main(argv=None) -> dict:
 
     device = jax.devices()[0]
     prng = jax.config.jax_default_prng_impl
-    print(f"device: {device.platform} {device.device_kind}; jax {jax.__version__}; PRNG {prng}", flush=True)
+    print(f"device: {device.platform} {device.device_kind}; jax {jax.__version__}; PRNG {prng}; "
+          f"overrides {args.overrides or 'none'}; XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}", flush=True)
     rows = []
     dtypes = args.dtypes.split(",")
     for name in args.models.split(","):
@@ -145,7 +150,7 @@ def main(argv=None) -> dict:
                              f"{row['step_compile_s']:.1f}s) | ratio {row['ratio_fused_over_baseline']:.2f}x")
                 print(line, flush=True)
     result = {"bench": "reward_training", "device": f"{device.platform}:{device.device_kind}",
-              "jax": jax.__version__, "prng": prng, "quick": args.quick, "dtypes": dtypes, "rows": rows}
+              "jax": jax.__version__, "prng": prng, "overrides": args.overrides, "quick": args.quick, "dtypes": dtypes, "rows": rows}
     fewest = min(int(p) for p in args.pairs.split(","))
     target = [r for r in rows if r["model"] == "PrefMMT" and r["pairs"] == fewest]
     if target:
