@@ -8,8 +8,9 @@ It prints ms/step, steps/s, the fused/baseline ratio, compile times and the proj
 10k PrefMMT steps with 100 queries (the paper's setting: 10 000 epochs x 1 step; target <= 30 s on
 an H100). `--dtypes float32,bfloat16` also times bfloat16 compute (float32 params); the per-step
 baseline is measured with the first dtype only. `--quick`: tiny models on CPU. Dropout masks are
-drawn with JAX's default PRNG; `JAX_DEFAULT_PRNG_IMPL=rbg` in the environment times the cheaper
-RBG generator (other random numbers, same determinism).
+drawn with threefry (JAX's default, PT's); `--dropout_prng rbg` times XLA's RngBitGenerator
+(`RewardTrainConfig.dropout_prng`: other masks, same determinism). `--set attn_dropout=0,...`
+overrides model-config fields for diagnostic rows.
 
     python experiments/bench_reward_training.py            # GPU, published sizes
     python experiments/bench_reward_training.py --quick    # CPU smoke run
@@ -53,7 +54,7 @@ def bench_one(name: str, n_pairs: int, dtype: str, with_baseline: bool, args) ->
     host_pairs = synthetic_pairs(n_pairs, args.query_len, args.obs_dim, args.act_dim)
     pairs = trainer.prepare_pairs(host_pairs)
     train_cfg = default_train_config(name, batch_size=args.batch_size, n_epochs=10000, query_len=args.query_len,
-                                     num_query=n_pairs)
+                                     num_query=n_pairs, dropout_prng=args.dropout_prng)
     per_epoch = train_cfg.steps_per_epoch
     state = trainer.init_state_jit(model_cfg, train_cfg, default_hparams(name), args.obs_dim, args.act_dim,
                                    trainer.as_raw_key(0))
@@ -122,6 +123,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--skip_baseline", action="store_true", help="time the fused path only")
     parser.add_argument("--dtypes", default="float32",
                         help="comma-separated compute dtypes (float32, bfloat16; params stay float32)")
+    parser.add_argument("--dropout_prng", default="threefry", choices=("threefry", "rbg"),
+                        help="RewardTrainConfig.dropout_prng: generator of the dropout masks")
     parser.add_argument("--set", default="", metavar="FIELD=VALUE,...",
                         help="model-config overrides for a diagnostic row, e.g. attn_dropout=0,resid_dropout=0")
     args = parser.parse_args(argv)
@@ -133,7 +136,8 @@ def main(argv=None) -> dict:
 
     device = jax.devices()[0]
     prng = jax.config.jax_default_prng_impl
-    print(f"device: {device.platform} {device.device_kind}; jax {jax.__version__}; PRNG {prng}; "
+    print(f"device: {device.platform} {device.device_kind}; jax {jax.__version__}; PRNG {prng}, "
+          f"dropout masks {args.dropout_prng}; "
           f"overrides {args.overrides or 'none'}; XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}", flush=True)
     rows = []
     dtypes = args.dtypes.split(",")
@@ -150,7 +154,8 @@ def main(argv=None) -> dict:
                              f"{row['step_compile_s']:.1f}s) | ratio {row['ratio_fused_over_baseline']:.2f}x")
                 print(line, flush=True)
     result = {"bench": "reward_training", "device": f"{device.platform}:{device.device_kind}",
-              "jax": jax.__version__, "prng": prng, "overrides": args.overrides, "quick": args.quick, "dtypes": dtypes, "rows": rows}
+              "jax": jax.__version__, "prng": prng, "dropout_prng": args.dropout_prng, "overrides": args.overrides,
+              "quick": args.quick, "dtypes": dtypes, "rows": rows}
     fewest = min(int(p) for p in args.pairs.split(","))
     target = [r for r in rows if r["model"] == "PrefMMT" and r["pairs"] == fewest]
     if target:

@@ -63,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output_dir", default="./logs/pref_reward")
     p.add_argument("--export_pt", action="store_true", help="also write PT's best_model.pkl / model.pkl")
     p.add_argument("--early_stop", action="store_true")
+    p.add_argument("--dropout_prng", default="threefry", choices=("threefry", "rbg"),
+                   help="generator of the dropout masks (rbg: XLA's RngBitGenerator, faster on GPU)")
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
     return p
 
@@ -155,7 +157,8 @@ def run(args) -> dict:
     model_cfg = get_config(model_type, args.preset)
     train_cfg = default_train_config(model_type, batch_size=args.batch_size, n_epochs=args.n_epochs,
                                      query_len=query_len, num_query=len(train_labels), eval_every=args.eval_every,
-                                     ckpt_every=args.ckpt_every, early_stop=args.early_stop)
+                                     ckpt_every=args.ckpt_every, early_stop=args.early_stop,
+                                     dropout_prng=args.dropout_prng)
     overrides = {k: v for k, v in (("lr", args.lr), ("weight_decay", args.weight_decay)) if v is not None}
     hparams = default_hparams(model_type, **overrides)
 

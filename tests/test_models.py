@@ -190,13 +190,85 @@ def _param_keys(name, **overrides):
 
 def test_ablations_lack_their_parameters():
     full, intra, inter = _param_keys("PrefMMT"), _param_keys("PrefIntra"), _param_keys("PrefInter")
-    assert {"intra_state", "intra_action", "inter_modal"} <= full
-    assert {"intra_state", "intra_action"} <= intra and not any(k.startswith("inter") for k in intra)
+    assert {"intra", "inter_modal"} <= full
+    assert "intra" in intra and not any(k.startswith("inter") for k in intra)
     assert "inter_modal" in inter and not any(k.startswith("intra") for k in inter)
     params = _model("PrefMMT").variables["params"]
-    for direction in ("cross_state_queries", "cross_action_queries"):  # each direction its own projections
-        assert set(params["inter_modal"]["layer_0"][direction]) == {"query", "key", "value", "out"}
+    # Per-stream parts carry a leading stream axis of 2 (state, action), one parameter set each: the two
+    # intra stacks and the two cross-attention directions have their own projections.
+    cross = params["inter_modal"]["layer_0"]["cross"]
+    assert set(cross) == {"query", "key", "value", "out"}
+    for proj in cross.values():
+        assert proj["kernel"].shape == (2, 32, 32)
+        assert not np.allclose(proj["kernel"][0], proj["kernel"][1])
+    intra_qkv = params["intra"]["block_0"]["attn"]["query"]["kernel"]
+    assert intra_qkv.shape == (2, 32, 32) and not np.allclose(intra_qkv[0], intra_qkv[1])
+    assert params["state_embedding"]["kernel"].shape == (OBS, 32)
+    assert params["action_embedding"]["kernel"].shape == (ACT, 32)
     assert params["timestep_embedding"]["embedding"].shape == (1001, 32)  # one table, shared by both streams
+
+
+def test_streams_are_not_interchangeable():
+    """Swapping the two streams' parameter slices changes the rewards: state and action really go
+    through different weights, and the cross-attention reads the other stream."""
+    compiled = _model("PrefMMT")
+    batch = _batch(seed=9)
+    reference = np.asarray(compiled.evaluate(compiled.variables, *batch)[0])
+    params = jax.tree_util.tree_map(lambda x: x, compiled.variables["params"])
+    params["inter_modal"] = jax.tree_util.tree_map(lambda x: x[::-1], params["inter_modal"])
+    swapped = np.asarray(compiled.evaluate({"params": params}, *batch)[0])
+    assert np.max(np.abs(swapped - reference)) > 1e-4
+
+
+def _layer_norm(x, p, eps):
+    mean, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
+    return (x - mean) / np.sqrt(var + eps) * p["scale"] + p["bias"]
+
+
+def _dense(x, p):
+    return x @ p["kernel"] + p["bias"]
+
+
+def test_cross_modal_layer_by_hand():
+    """One inter-modal layer against numpy: stream 0 (state) queries attend causally to stream 1 (action)
+    keys/values with the first slice of each projection, stream 1 to stream 0 with the second; then
+    pre-LN ReLU feed-forward per stream. Padded keys are hidden."""
+    from prefmmt_jax.models.layers import causal_allowed
+    from prefmmt_jax.models.mmt import CrossModalLayer
+
+    cfg = get_config("PrefMMT", "tiny")
+    d, heads, eps = cfg.embed_dim, cfg.n_head, cfg.layer_norm_eps
+    rng = np.random.default_rng(11)
+    streams = jnp.asarray(rng.normal(size=(2, B, T, d)), jnp.float32)
+    mask = jnp.ones((B, T)).at[1, :2].set(0.0)
+    allowed = causal_allowed(mask)
+    layer = CrossModalLayer(cfg)
+    variables = layer.init({"params": jax.random.PRNGKey(5)}, streams, allowed, False)
+    out, weights = layer.apply(variables, streams, allowed, False)
+    p = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), variables["params"])
+    x = np.asarray(streams, np.float64)
+    ok = np.asarray(allowed)[:, 0]  # [B, Tq, Tk]
+
+    def stream(tree, m):
+        return jax.tree_util.tree_map(lambda leaf: leaf[m], tree)
+
+    normed = [_layer_norm(x[m], stream(p["ln"], m), eps) for m in range(2)]
+    for m in range(2):  # m: the query stream; keys/values come from the other one
+        attn = stream(p["cross"], m)
+        split = lambda y: y.reshape(B, T, heads, d // heads)
+        q, k, v = (split(_dense(normed[src], attn[name])) for src, name in
+                   ((m, "query"), (1 - m, "key"), (1 - m, "value")))
+        scores = np.einsum("bqhd,bkhd->bhqk", q, k) / np.sqrt(d // heads)
+        scores = np.where(ok[:, None], scores, -np.inf)
+        w = np.exp(scores - scores.max(-1, keepdims=True))
+        w /= w.sum(-1, keepdims=True)
+        np.testing.assert_allclose(np.asarray(weights[m]), w, atol=1e-5)
+        z = _dense(np.einsum("bhqk,bkhd->bqhd", w, v).reshape(B, T, d), attn["out"])
+        y = x[m] + z
+        mlp = stream(p["mlp"], m)
+        h = _layer_norm(y, stream(p["ln_mlp"], m), eps)
+        y = y + _dense(np.maximum(_dense(h, mlp["fc"]), 0.0), mlp["proj"])
+        np.testing.assert_allclose(np.asarray(out[m]), y, atol=1e-4)
 
 
 def test_pt_weighted_sum_switch_changes_tree_and_output():

@@ -211,6 +211,29 @@ def test_same_dropout_key_for_both_segments():
     assert not np.allclose(train_scores[0], other[0])
 
 
+def test_rbg_dropout_masks_are_deterministic_and_keep_the_pair_rule():
+    """dropout_prng="rbg": masks come from XLA's RngBitGenerator, the same key gives the same scores,
+    both segments of a pair still share a mask, and the masks differ from threefry's."""
+    model_cfg = get_config("PrefMMT", "tiny")
+    pairs = trainer.prepare_pairs(random_pairs(4, 6))
+    twin = dict(pairs, observations_2=pairs["observations"], actions_2=pairs["actions"])
+    scores = {}
+    for impl in ("threefry", "rbg"):
+        cfg = default_train_config("PrefMMT", batch_size=4, n_epochs=1, query_len=6, num_query=4, dropout_prng=impl)
+        state = trainer.init_state_jit(model_cfg, cfg, default_hparams("PrefMMT"), 3, 2, trainer.as_raw_key(0))
+        score = jax.jit(lambda p, b, k: trainer.pair_scores(p, model_cfg, cfg, 3, 2, b, train=True, dropout_key=k))
+        key = jax.random.PRNGKey(7)
+        hlo = score.lower(state.params, twin, key).as_text()
+        assert ("rng_bit_generator" in hlo) == (impl == "rbg")
+        scores[impl] = np.asarray(score(state.params, twin, key))
+        np.testing.assert_array_equal(scores[impl], np.asarray(score(state.params, twin, key)))
+        np.testing.assert_array_equal(scores[impl][0], scores[impl][1])
+        assert not np.allclose(scores[impl][0], np.asarray(score(state.params, twin, jax.random.PRNGKey(8)))[0])
+    assert not np.allclose(scores["threefry"], scores["rbg"])
+    with pytest.raises(PrefMMTInputError, match="dropout_prng"):
+        default_train_config("PrefMMT", dropout_prng="philox")
+
+
 def test_bad_pairs_rejected_with_field_names():
     pairs = random_pairs(6, 5)
     with pytest.raises(PrefMMTInputError, match="timestep_2"):

@@ -12,9 +12,16 @@ Choices where the paper is silent (prefmmt_model.md §3): pre-LN GPT-2 blocks wi
 dropout 0.1, an input LayerNorm + embedding dropout per stream (DT/PT preprocessing), a final LayerNorm
 after each stack (GPT-2's ln_f), PT's per-step head after the elementwise mean pooling.
 
+Layout (for speed): after the two input embeddings, the streams travel as one array [2, B, T, d]
+(index 0 = state, 1 = action). Every per-stream part (layer norms, intra stacks, cross-attention
+directions, feed-forwards) is `nn.vmap`ped over that stream axis with its own parameters per stream
+(leading axis 2 in the parameter tree), so each matmul runs once for both streams instead of twice.
+Cross-attention reads its keys/values from the stream axis reversed: state queries over action keys
+and action queries over state keys, each direction with its own Q/K/V/out projections.
+
 PrefIntra (`n_inter_layer == 0`) has no `inter_modal` parameters and pools the intra outputs;
-PrefInter (`n_intra_layer == 0`) has no `intra_state` / `intra_action` parameters and feeds the
-embedded sequences straight into the inter-modal encoder.
+PrefInter (`n_intra_layer == 0`) has no `intra` parameters and feeds the embedded sequences straight
+into the inter-modal encoder.
 """
 from __future__ import annotations
 
@@ -27,56 +34,58 @@ from prefmmt_jax.models.config import MMTConfig
 from prefmmt_jax.models.layers import (CausalTransformer, FeedForward, MultiHeadAttention, causal_allowed,
                                        per_step_head, prepared_inputs, timestep_embedding)
 
+STREAMS = ("state", "action")  # order of the leading stream axis
+
+
+def per_stream(module_cls, in_axes):
+    """`module_cls` with one set of parameters per stream, applied to a leading stream axis of size 2
+    as one batched computation (fresh dropout masks per stream)."""
+    return nn.vmap(module_cls, variable_axes={"params": 0}, split_rngs={"params": True, "dropout": True},
+                   in_axes=in_axes, out_axes=0, axis_size=len(STREAMS))
+
+
+StreamLayerNorm = per_stream(nn.LayerNorm, 0)
+StreamCausalTransformer = per_stream(CausalTransformer, (0, None, None))          # (x, allowed, train)
+StreamAttention = per_stream(MultiHeadAttention, (0, 0, None, None))              # (q_in, kv_in, allowed, train)
+StreamFeedForward = per_stream(FeedForward, (0, None))                            # (x, train)
+
 
 class CrossModalLayer(nn.Module):
-    """One inter-modal layer: causal cross-attention both ways (each with its own Q/K/V/out
-    projections), then LN + feed-forward per stream, all pre-LN with residuals."""
+    """One inter-modal layer over streams [2,B,T,d]: causal cross-attention both ways (each direction
+    with its own Q/K/V/out projections), then LN + feed-forward per stream, all pre-LN with residuals.
+    Returns (streams, weights [2,B,H,T,T]: state queries over action keys, then the reverse)."""
 
     config: Any
 
     @nn.compact
-    def __call__(self, states, actions, allowed, train: bool):
+    def __call__(self, streams, allowed, train: bool):
         cfg, dtype = self.config, self.config.compute_dtype
-
-        def ln(name):
-            return nn.LayerNorm(epsilon=cfg.layer_norm_eps, dtype=dtype, name=name)
-
-        def cross(name):
-            return MultiHeadAttention(cfg.embed_dim, cfg.n_head, cfg.attn_dropout, cfg.resid_dropout, dtype,
-                                      name=name)
-
-        states_in, actions_in = ln("ln_state")(states), ln("ln_action")(actions)
-        # A -> S: state queries attend to action keys/values; S -> A: the reverse.
-        z_state, w_state = cross("cross_state_queries")(states_in, actions_in, allowed, train)
-        z_action, w_action = cross("cross_action_queries")(actions_in, states_in, allowed, train)
-        states = states + z_state
-        actions = actions + z_action
-        states = states + FeedForward(cfg.embed_dim, cfg.mlp_ratio, cfg.resid_dropout, dtype,
-                                      name="mlp_state")(ln("ln_mlp_state")(states), train)
-        actions = actions + FeedForward(cfg.embed_dim, cfg.mlp_ratio, cfg.resid_dropout, dtype,
-                                        name="mlp_action")(ln("ln_mlp_action")(actions), train)
-        return states, actions, w_state, w_action
+        normed = StreamLayerNorm(epsilon=cfg.layer_norm_eps, dtype=dtype, name="ln")(streams)
+        # keys/values from the other stream: reversing the stream axis pairs S queries with A keys
+        z, weights = StreamAttention(cfg.embed_dim, cfg.n_head, cfg.attn_dropout, cfg.resid_dropout, dtype,
+                                     name="cross")(normed, normed[::-1], allowed, train)
+        streams = streams + z
+        h = StreamLayerNorm(epsilon=cfg.layer_norm_eps, dtype=dtype, name="ln_mlp")(streams)
+        streams = streams + StreamFeedForward(cfg.embed_dim, cfg.mlp_ratio, cfg.resid_dropout, dtype,
+                                              name="mlp")(h, train)
+        return streams, weights
 
 
 class InterModalEncoder(nn.Module):
-    """`n_layer` cross-modal layers plus a final LayerNorm per stream."""
+    """`n_layer` cross-modal layers plus a final LayerNorm per stream. Weights: [L,2,B,H,T,T]."""
 
     config: Any
     n_layer: int
 
     @nn.compact
-    def __call__(self, states, actions, allowed, train: bool):
+    def __call__(self, streams, allowed, train: bool):
         cfg = self.config
-        state_weights, action_weights = [], []
+        weights = []
         for layer in range(self.n_layer):
-            states, actions, w_s, w_a = CrossModalLayer(cfg, name=f"layer_{layer}")(states, actions, allowed,
-                                                                                     train)
-            state_weights.append(w_s)
-            action_weights.append(w_a)
-        states = nn.LayerNorm(epsilon=cfg.layer_norm_eps, dtype=cfg.compute_dtype, name="ln_final_state")(states)
-        actions = nn.LayerNorm(epsilon=cfg.layer_norm_eps, dtype=cfg.compute_dtype,
-                               name="ln_final_action")(actions)
-        return states, actions, jnp.stack(state_weights), jnp.stack(action_weights)
+            streams, w = CrossModalLayer(cfg, name=f"layer_{layer}")(streams, allowed, train)
+            weights.append(w)
+        streams = StreamLayerNorm(epsilon=cfg.layer_norm_eps, dtype=cfg.compute_dtype, name="ln_final")(streams)
+        return streams, jnp.stack(weights)
 
 
 class MultimodalRewardTransformer(nn.Module):
@@ -97,22 +106,18 @@ class MultimodalRewardTransformer(nn.Module):
         observations, actions = prepared_inputs(self, observations, actions, timesteps, mask)
         allowed = causal_allowed(mask)
         time = timestep_embedding(cfg, timesteps)
+        streams = jnp.stack([nn.Dense(cfg.embed_dim, dtype=dtype, name="state_embedding")(observations) + time,
+                             nn.Dense(cfg.embed_dim, dtype=dtype, name="action_embedding")(actions) + time])
+        streams = StreamLayerNorm(epsilon=cfg.layer_norm_eps, dtype=dtype, name="input_ln")(streams)
+        streams = nn.Dropout(cfg.embd_dropout)(streams, deterministic=not train)
 
-        def embed(x, modality):
-            x = nn.Dense(cfg.embed_dim, dtype=dtype, name=f"{modality}_embedding")(x) + time
-            x = nn.LayerNorm(epsilon=cfg.layer_norm_eps, dtype=dtype, name=f"{modality}_input_ln")(x)
-            return nn.Dropout(cfg.embd_dropout)(x, deterministic=not train)
-
-        states, acts = embed(observations, "state"), embed(actions, "action")
         attention = {}
         if cfg.use_intra_encoder:
-            states, attention["intra_state"] = CausalTransformer(cfg, cfg.n_intra_layer, name="intra_state")(
-                states, allowed, train)
-            acts, attention["intra_action"] = CausalTransformer(cfg, cfg.n_intra_layer, name="intra_action")(
-                acts, allowed, train)
+            streams, weights = StreamCausalTransformer(cfg, cfg.n_intra_layer, name="intra")(streams, allowed, train)
+            attention["intra_state"], attention["intra_action"] = weights[0], weights[1]
         if cfg.use_inter_encoder:
-            states, acts, attention["inter_state"], attention["inter_action"] = InterModalEncoder(
-                cfg, cfg.n_inter_layer, name="inter_modal")(states, acts, allowed, train)
-        pooled = 0.5 * (states + acts)  # elementwise mean pooling of the two time-aligned streams
+            streams, weights = InterModalEncoder(cfg, cfg.n_inter_layer, name="inter_modal")(streams, allowed, train)
+            attention["inter_state"], attention["inter_action"] = weights[:, 0], weights[:, 1]
+        pooled = jnp.mean(streams, axis=0)  # elementwise mean pooling of the two time-aligned streams
         rewards = jnp.where(mask > 0, per_step_head(pooled, cfg.head_hidden, dtype), 0.0)
         return rewards, {"score_terms": rewards, "attention": attention}

@@ -25,6 +25,7 @@ MODEL_NAMES = ("MR", "PrefLSTM", "PT", "PrefMMT", "PrefIntra", "PrefInter")
 MODEL_ALIASES = {"PrefTransformer": "PT", "NMR": "PrefLSTM"}
 OPTIMIZERS = ("adamw", "adam")
 SCHEDULES = ("warmup_cosine", "constant")
+DROPOUT_PRNGS = ("threefry", "rbg")
 
 
 def canonical_model_name(name: str) -> str:
@@ -50,6 +51,10 @@ class RewardTrainConfig:
     early_stop: bool = False     # PT: off by default; min_delta 1e-3, patience 10 (evaluations)
     min_delta: float = 1e-3
     patience: int = 10
+    # Generator of the dropout masks. "threefry" is JAX's default (and PT's); "rbg" draws them with
+    # XLA's RngBitGenerator from a key derived from the same threefry key: other masks, equally
+    # deterministic, several times cheaper on GPU (see BENCHMARKS.md).
+    dropout_prng: str = "threefry"
 
     def __post_init__(self):
         for name in ("batch_size", "n_epochs", "query_len", "num_query", "eval_every"):
@@ -60,7 +65,7 @@ class RewardTrainConfig:
         if self.ckpt_every < 0:
             raise PrefMMTInputError(f"ckpt_every must be >= 0, got {self.ckpt_every}", field="ckpt_every",
                                     expected="an int >= 0")
-        for name, allowed in (("optimizer", OPTIMIZERS), ("schedule", SCHEDULES)):
+        for name, allowed in (("optimizer", OPTIMIZERS), ("schedule", SCHEDULES), ("dropout_prng", DROPOUT_PRNGS)):
             if getattr(self, name) not in allowed:
                 raise PrefMMTInputError(f"unknown {name} {getattr(self, name)!r}", field=name,
                                         expected=f"one of {allowed}")

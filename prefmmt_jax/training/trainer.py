@@ -83,14 +83,23 @@ def pair_scores(params, model_cfg, train_cfg: RewardTrainConfig, obs_dim: int, a
     timesteps = jnp.stack([batch["timestep_1"], batch["timestep_2"]])
     mask = jnp.ones(timesteps.shape, jnp.float32)  # training never has padding (PT)
 
+    rngs = {"dropout": dropout_rng(dropout_key, train_cfg.dropout_prng)}
+
     def score_one(obs, act, ts, m):
-        rewards, aux = module.apply({"params": params}, obs, act, ts, m, train=train,
-                                    rngs={"dropout": dropout_key})
+        rewards, aux = module.apply({"params": params}, obs, act, ts, m, train=train, rngs=rngs)
         terms = aux.get("score_terms", rewards) if isinstance(aux, dict) else rewards
         terms = jnp.reshape(terms, ts.shape).astype(jnp.float32)
         return segment_score(terms, m, reduction)
 
     return jax.vmap(score_one)(observations, actions, timesteps, mask)
+
+
+def dropout_rng(key: jax.Array, impl: str) -> jax.Array:
+    """The key the model's dropout layers draw from: the raw threefry key itself, or (impl "rbg") an
+    RBG key made from 4 words of it, so the masks come from XLA's RngBitGenerator."""
+    if impl == "threefry":
+        return key
+    return jax.random.wrap_key_data(jax.random.bits(key, (4,), jnp.uint32), impl="rbg")
 
 
 def _take(pairs: dict, index: jax.Array) -> dict:
