@@ -1,4 +1,5 @@
 """Reward training: BT loss, scores, PT's schedule, one compilation, resume == uninterrupted, learning."""
+import json
 import math
 import os
 import time
@@ -308,6 +309,27 @@ def test_reward_model_save_load_matches_apply(tmp_path):
         model.rewards(obs[..., :2], act)
     with pytest.raises(PrefMMTInputError, match="no reward model"):
         load_reward_model(str(tmp_path / "nothing"))
+
+
+def test_checkpoint_of_another_model_layout_is_rejected_by_leaf_path(tmp_path):
+    """A checkpoint whose stored tree is not the one this version builds (an older PrefMMT layout had
+    `intra_state` / `intra_action`) fails naming the leaf, and the Table 1 cache treats it as stale."""
+    from prefmmt_jax.experiments.stages import checkpoint_ready
+    model_cfg = get_config("PrefMMT", "tiny")
+    cfg = default_train_config("PrefMMT", batch_size=4, n_epochs=1, query_len=6, num_query=4)
+    state = trainer.init_state_jit(model_cfg, cfg, default_hparams("PrefMMT"), 3, 2, trainer.as_raw_key(0))
+    path = ckpt.save_reward_model(str(tmp_path / "rm"), model_cfg, state.params, 3, 2, query_len=6)
+    assert ckpt.reward_model_layout_matches(path) and checkpoint_ready(path)
+    meta_file = os.path.join(path, "meta.json")
+    with open(meta_file) as handle:
+        meta = json.load(handle)
+    meta["param_paths"] = [p.replace("['intra']", "['intra_state']") for p in meta["param_paths"]]
+    with open(meta_file, "w") as handle:
+        json.dump(meta, handle)
+    assert not ckpt.reward_model_layout_matches(path) and not checkpoint_ready(path)
+    with pytest.raises(PrefMMTInputError, match="older model layout") as info:
+        load_reward_model(path)
+    assert "intra_state" in str(info.value) and "meta.json" in str(info.value)
 
 
 def test_reward_model_saves_and_loads_through_relative_paths(tmp_path, monkeypatch):

@@ -121,7 +121,9 @@ def train_reward(cfg: Table1Config, data: TaskData, queries, method: str, seeds:
 
 
 def checkpoint_ready(path: pathlib.Path) -> bool:
-    return (pathlib.Path(path) / "meta.json").is_file()
+    """A finished reward checkpoint of this version's model layout (an older layout is retrained)."""
+    from prefmmt_jax.training.checkpoint import reward_model_layout_matches
+    return (pathlib.Path(path) / "meta.json").is_file() and reward_model_layout_matches(str(path))
 
 
 def relabel(cfg: Table1Config, data: TaskData, method: str, ckpt_dirs) -> np.ndarray:

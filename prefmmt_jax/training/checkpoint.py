@@ -14,8 +14,10 @@ identical across orbax 0.12.4 - 0.12.8 and across CPU / GPU (no sharding metadat
 - `save_checkpoint(ckpt_dir, state, ...)` -> `<ckpt_dir>/epoch_<8 digits>` (keeps the newest `keep`);
 - `latest_checkpoint(ckpt_dir)` -> newest complete checkpoint or None;
 - `load_checkpoint(path)` -> `RestoredCheckpoint` (state, best params, history, ...);
-- `save_reward_model(path, model_cfg, params, obs_dim, act_dim)` / `read_reward_model_arrays(path)`:
-  params only, what `RewardModel` loads.
+- `save_reward_model(path, model_cfg, params, obs_dim, act_dim)` / `read_reward_model(path)`:
+  params only, what `RewardModel` loads; `reward_model_layout_matches(path)`.
+Loading checks the stored leaf paths against the tree this version builds, so a checkpoint of an
+older model layout fails with the first differing leaf named (never a silent mis-assignment).
 """
 from __future__ import annotations
 
@@ -117,7 +119,22 @@ def _read_leaves(path: str, count: int) -> list[np.ndarray]:
     return [arrays[n] for n in names]
 
 
+def _check_layout(template, paths: list[str], file: str) -> None:
+    """The stored leaf paths must be the tree this version builds from the stored config; a checkpoint
+    of an older model layout fails here, naming the first leaf that differs."""
+    wanted = _leaf_paths(template)
+    if not paths or list(paths) == wanted:
+        return
+    for index, (stored, want) in enumerate(zip(list(paths) + [None] * len(wanted), wanted + [None] * len(paths))):
+        if stored != want:
+            raise PrefMMTInputError(
+                f"the stored parameter tree differs from the one this prefmmt_jax builds at leaf {index} "
+                "(a checkpoint of an older model layout? retrain, or load it with the version that wrote it)",
+                file=file, field=str(stored), expected=str(want))
+
+
 def _fill_template(template, leaves: list[np.ndarray], file: str, paths: list[str]):
+    _check_layout(template, paths, file)
     flat, treedef = jax.tree_util.tree_flatten(template)
     if len(flat) != len(leaves):
         raise PrefMMTInputError(f"{len(leaves)} arrays, model needs {len(flat)}", file=file,
@@ -259,6 +276,16 @@ def read_reward_model(path: str):
         leaves = _read_leaves(path, n_state + n_best)[n_state:]
         params = _fill_template(template, leaves, meta_file, meta["param_paths"])
     return model_cfg, params, obs_dim, act_dim, meta
+
+
+def reward_model_layout_matches(path: str) -> bool:
+    """Whether a reward-model dir (or training checkpoint) holds the parameter tree this version builds
+    for its config: False for a checkpoint of an older model layout, which a cache should rebuild."""
+    meta = _read_meta(path, (MODEL_FORMAT, TRAIN_FORMAT))
+    model_cfg = model_api.model_config_from_dict(meta["model_config"])
+    steps = int(meta.get("query_len") or meta.get("train_config", {}).get("query_len") or 25)
+    template = _params_template(model_cfg, int(meta["obs_dim"]), int(meta["act_dim"]), steps)
+    return list(meta.get("param_paths", [])) == _leaf_paths(template)
 
 
 def _params_template(model_cfg, obs_dim: int, act_dim: int, steps: int):
