@@ -124,6 +124,8 @@ def main(argv=None):
     parser.add_argument("--runs", default=None, help="comma-separated vmapped run counts ('none': skip)")
     parser.add_argument("--unrolls", default=None, help="comma-separated lax.scan unrolls to try")
     parser.add_argument("--skip_cpl", action="store_true")
+    parser.add_argument("--flat_adam", action="store_true", help="IQLConfig(flat_adam=True): Adam on one "
+                        "flat vector per network")
     parser.add_argument("--dtypes", default="float32",
                         help="comma-separated compute dtypes (float32, bfloat16); the per-step baseline is "
                              "measured once, with the first")
@@ -142,7 +144,7 @@ def main(argv=None):
         runs = [int(r) for r in args.runs.split(",")]
     unrolls = [int(u) for u in args.unrolls.split(",")] if args.unrolls else unrolls
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
-          f"PRNG {jax.config.jax_default_prng_impl}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}", flush=True)
+          f"PRNG {jax.config.jax_default_prng_impl}, flat_adam {args.flat_adam}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}", flush=True)
 
     dtypes = args.dtypes.split(",")
     results = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(), "quick": args.quick}
@@ -152,7 +154,8 @@ def main(argv=None):
         tag = "iql" if dtype == "float32" else f"iql_{dtype}"
         results[tag] = bench_learner(
             f"IQL {dtype}", iql,
-            lambda u: iql.IQLConfig(hidden_dims=hidden, batch_size=256, scan_unroll=u, compute_dtype=dtype),
+            lambda u: iql.IQLConfig(hidden_dims=hidden, batch_size=256, scan_unroll=u, compute_dtype=dtype,
+                                    flat_adam=args.flat_adam),
             iql.IQLHparams.locomotion(), data, 17, 6, n_steps, n_loop, unrolls, runs, baseline)
         baseline = results[tag]["per_step_updates_per_s"]
     del data

@@ -178,3 +178,20 @@ def test_bfloat16_compute_keeps_float32_params_and_learns():
     err = float(jnp.mean(jnp.abs(iql.actor_def(cfg, 1).deterministic(state.actor.params, eval_s) - 0.6 * eval_s)))
     print("bf16 bandit |pi(s) - f(s)|:", err)
     assert err < 0.08   # BC on the same data: ~0.15 (test_iql_learns_bandit_optimal_action)
+
+
+def test_flat_adam_gives_the_same_updates():
+    """flat_adam is a kernel-layout knob: the same networks after 20 updates (float32 rounding only),
+    with the optimiser moments stored as one vector per network."""
+    data = iql_dataset(small_dataset())
+    flat_cfg = iql.IQLConfig(hidden_dims=(32, 32), batch_size=64, max_steps=2000, flat_adam=True)
+    states = [iql.init_state(cfg, iql.IQLHparams.locomotion(), jax.random.PRNGKey(9), 3, 2) for cfg in (TINY, flat_cfg)]
+    moments = [leaf.ndim for leaf in jax.tree_util.tree_leaves(states[1].critic.opt_state) if leaf.ndim > 0]
+    assert moments == [1, 1]  # mu and nu, each one flat vector
+    tree, flat = (iql.update_chunk(s, data, 20)[0] for s in states)
+    for a, b in zip(jax.tree_util.tree_leaves((tree.actor.params, tree.critic.params, tree.value.params)),
+                    jax.tree_util.tree_leaves((flat.actor.params, flat.critic.params, flat.value.params))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+    moved = jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda x, y: jnp.abs(x - y).max(), states[0].critic.params,
+                                                             tree.critic.params))
+    assert max(float(m) for m in moved) > 1e-3  # the comparison is not between two untouched nets

@@ -43,6 +43,8 @@ class IQLConfig:
     actor_schedule: str = "cosine"    # "cosine" (IQL's opt_decay_schedule) or "constant"
     scan_unroll: int = 1              # lax.scan unroll of update_chunk (a speed knob only)
     compute_dtype: str = "float32"    # "bfloat16": dense layers in bf16, params/losses float32
+    flat_adam: bool = False           # Adam over one flat vector per network (a speed knob only:
+                                      # fewer, larger kernels for one seed; extra copies when vmapped)
 
     def __post_init__(self):
         object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
@@ -148,11 +150,15 @@ def awr_actor_loss(log_probs: jax.Array, weights: jax.Array) -> jax.Array:
     return -jnp.mean(weights * log_probs)
 
 
-_ADAM = optax.scale_by_adam()  # lr is applied by hand so it can be a traced hparam
+def _adam(config: IQLConfig) -> optax.GradientTransformation:
+    """Adam's direction (lr is applied by hand so it can be a traced hparam); `flat_adam` runs it on
+    the network's leaves concatenated into one vector (same numbers, other kernel layout)."""
+    adam = optax.scale_by_adam()
+    return optax.flatten(adam) if config.flat_adam else adam
 
 
-def _adam_step(net: NetState, grads, lr) -> NetState:
-    direction, opt_state = _ADAM.update(grads, net.opt_state, net.params)
+def _adam_step(config: IQLConfig, net: NetState, grads, lr) -> NetState:
+    direction, opt_state = _adam(config).update(grads, net.opt_state, net.params)
     params = jax.tree_util.tree_map(lambda p, d: p - lr * d, net.params, direction)
     return NetState(params=params, opt_state=opt_state)
 
@@ -186,7 +192,7 @@ def _init_state(config: IQLConfig, hparams: IQLHparams, key: jax.Array, obs_dim:
     actor_params = actor_def(config, act_dim).init_params(actor_key, obs_dim)
     critic_params = critic_def(config).init_params(critic_key, obs_dim, act_dim)
     value_params = value_def(config).init_params(value_key, obs_dim)
-    net = lambda p: NetState(params=p, opt_state=_ADAM.init(p))
+    net = lambda p: NetState(params=p, opt_state=_adam(config).init(p))
     return IQLState(actor=net(actor_params), critic=net(critic_params),
                     target_critic_params=critic_params, value=net(value_params),
                     hparams=_as_float32(hparams), key=key, step=jnp.zeros((), jnp.int32),
@@ -237,7 +243,7 @@ def _update_step(state: IQLState, dataset: Mapping[str, jax.Array]):
         return jnp.mean(expectile_loss(q_target - v, hp.expectile)), v
 
     (value_loss, v_old), value_grads = jax.value_and_grad(value_loss_fn, has_aux=True)(state.value.params)
-    new_value = _adam_step(state.value, value_grads, hp.value_lr)
+    new_value = _adam_step(cfg, state.value, value_grads, hp.value_lr)
 
     # V_new on s (actor's advantage) and s' (critic's target) in one forward pass
     v_both = value.apply({"params": new_value.params},
@@ -251,7 +257,7 @@ def _update_step(state: IQLState, dataset: Mapping[str, jax.Array]):
         return awr_actor_loss(log_probs, weights)
 
     actor_loss, actor_grads = jax.value_and_grad(actor_loss_fn)(state.actor.params)
-    new_actor = _adam_step(state.actor, actor_grads, actor_lr_at(cfg, hp, state.step))
+    new_actor = _adam_step(cfg, state.actor, actor_grads, actor_lr_at(cfg, hp, state.step))
 
     target_q = jax.lax.stop_gradient(batch["rewards"] + hp.discount * batch["masks"] * next_v)
 
@@ -260,7 +266,7 @@ def _update_step(state: IQLState, dataset: Mapping[str, jax.Array]):
         return jnp.mean(jnp.sum((qs - target_q[None]) ** 2, axis=0)), qs
 
     (critic_loss, qs), critic_grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic.params)
-    new_critic = _adam_step(state.critic, critic_grads, hp.critic_lr)
+    new_critic = _adam_step(cfg, state.critic, critic_grads, hp.critic_lr)
     new_target = polyak(state.target_critic_params, new_critic.params, hp.tau)
 
     new_state = state.replace(actor=new_actor, critic=new_critic, target_critic_params=new_target,
