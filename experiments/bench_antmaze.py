@@ -51,9 +51,11 @@ def bench_env(maze: str, n_envs: int, n_steps: int, variant: str, seed: int = 0)
         return xs
 
     fn = jax.jit(rollout)
+    print(f"{maze:6s} {variant:9s} envs={n_envs:5d} compiling + first call ...", flush=True)
     t0 = time.time()
     jax.block_until_ready(fn(jax.random.PRNGKey(seed)))
     compile_s = time.time() - t0
+    print(f"{maze:6s} {variant:9s} envs={n_envs:5d} first call (compile) {compile_s:.1f}s", flush=True)
     t0 = time.time()
     out = jax.block_until_ready(fn(jax.random.PRNGKey(seed + 1)))
     run_s = time.time() - t0

@@ -8,6 +8,8 @@
 # mjx_hopper, mjx_walker2d (group: mjx), antmaze_large, antmaze_medium_full (group: antmaze; the
 # latter times the 1M-transition collection), sac_hopper (SAC to expert), datasets (full preset
 # build), sharding (several GPUs). MJX steps install the wheels in .whl/ (mujoco, mujoco-mjx, ...).
+# Limits come from measured times (BENCHMARKS.md): one AntMaze step needs a call of its own (its
+# first compile on an H100 took longer than 170 s), as do sac_hopper and datasets.
 set -o pipefail
 cd "$(dirname "$0")/.."
 LOGS="${OUT:-gpu_logs}"
@@ -43,19 +45,19 @@ for step in $(for s in "$@"; do expand "$s"; done); do
   case "$step" in
     rt_prefmmt) run $step 170 python $RT --models PrefMMT --pairs 100,256 --dtypes bfloat16 --steps 200 \
       --baseline_steps 30 ;;
-    rt_prefmmt_rbg) run $step 60 python $RT --models PrefMMT --pairs 100 --dtypes bfloat16 --steps 300 \
+    rt_prefmmt_rbg) run $step 110 python $RT --models PrefMMT --pairs 100 --dtypes bfloat16 --steps 300 \
       --skip_baseline --dropout_prng rbg ;;
     rt_pt) run $step 100 python $RT --models PT --pairs 256,100 --dtypes bfloat16 --steps 300 --baseline_steps 50 ;;
     iql)
-      run iql_flat 55 python experiments/bench_iql.py --dtypes bfloat16 --unrolls 4 --runs 256 --skip_cpl --flat_adam
+      run iql_flat 95 python experiments/bench_iql.py --dtypes bfloat16 --unrolls 4 --runs 256 --skip_cpl --flat_adam
       run iql_tree 35 python experiments/bench_iql.py --dtypes bfloat16 --unrolls 4 --runs none --skip_cpl ;;
     mjx_hopper) wheels; run $step 200 python experiments/bench_mjx_envs.py --envs hopper --batch-sizes 131072 \
       --presets it4_floor it4_floor_euler --plan full --max-seconds 190 ;;
     mjx_walker2d) wheels; run $step 150 python experiments/bench_mjx_envs.py --envs walker2d --batch-sizes 65536 \
       --presets it4_floor --plan full --max-seconds 140 ;;
-    antmaze_large) wheels; run $step 180 python experiments/bench_antmaze.py --mazes large --batches 4096 \
+    antmaze_large) wheels; run $step 540 python experiments/bench_antmaze.py --mazes large --batches 4096 \
       --variants optimised naive ;;
-    antmaze_medium_full) wheels; run $step 200 python experiments/bench_antmaze.py --mazes medium --batches 4096 \
+    antmaze_medium_full) wheels; run $step 540 python experiments/bench_antmaze.py --mazes medium --batches 4096 \
       --variants optimised naive --dataset-preset full ;;
     sac_hopper) wheels; run $step 560 python experiments/bench_sac.py --tasks hopper ;;
     datasets) wheels; run $step 560 python experiments/bench_datasets.py ;;
