@@ -144,7 +144,8 @@ def main(argv=None):
         runs = [int(r) for r in args.runs.split(",")]
     unrolls = [int(u) for u in args.unrolls.split(",")] if args.unrolls else unrolls
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
-          f"PRNG {jax.config.jax_default_prng_impl}, flat_adam {args.flat_adam}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}", flush=True)
+          f"PRNG {jax.config.jax_default_prng_impl}, flat_adam {args.flat_adam}, "
+          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}", flush=True)
 
     dtypes = args.dtypes.split(",")
     results = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(), "quick": args.quick}

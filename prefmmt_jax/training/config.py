@@ -53,7 +53,7 @@ class RewardTrainConfig:
     patience: int = 10
     # Generator of the dropout masks. "threefry" is JAX's default (and PT's); "rbg" draws them with
     # XLA's RngBitGenerator from a key derived from the same threefry key: other masks, equally
-    # deterministic, several times cheaper on GPU (see BENCHMARKS.md).
+    # deterministic, meant to be cheaper on GPU (its GPU timing is still to be measured: BENCHMARKS.md).
     dropout_prng: str = "threefry"
 
     def __post_init__(self):
@@ -65,7 +65,8 @@ class RewardTrainConfig:
         if self.ckpt_every < 0:
             raise PrefMMTInputError(f"ckpt_every must be >= 0, got {self.ckpt_every}", field="ckpt_every",
                                     expected="an int >= 0")
-        for name, allowed in (("optimizer", OPTIMIZERS), ("schedule", SCHEDULES), ("dropout_prng", DROPOUT_PRNGS)):
+        for name, allowed in (("optimizer", OPTIMIZERS), ("schedule", SCHEDULES),
+                              ("dropout_prng", DROPOUT_PRNGS)):
             if getattr(self, name) not in allowed:
                 raise PrefMMTInputError(f"unknown {name} {getattr(self, name)!r}", field=name,
                                         expected=f"one of {allowed}")
