@@ -22,6 +22,7 @@ older model layout fails with the first differing leaf named (never a silent mis
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -125,7 +126,7 @@ def _check_layout(template, paths: list[str], file: str) -> None:
     wanted = _leaf_paths(template)
     if not paths or list(paths) == wanted:
         return
-    for index, (stored, want) in enumerate(zip(list(paths) + [None] * len(wanted), wanted + [None] * len(paths))):
+    for index, (stored, want) in enumerate(itertools.zip_longest(paths, wanted)):
         if stored != want:
             raise PrefMMTInputError(
                 f"the stored parameter tree differs from the one this prefmmt_jax builds at leaf {index} "
