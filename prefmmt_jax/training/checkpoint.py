@@ -265,10 +265,7 @@ def read_reward_model(path: str):
     (whose *best* params are used)."""
     meta = _read_meta(path, (MODEL_FORMAT, TRAIN_FORMAT))
     meta_file = os.path.join(path, META_FILE)
-    model_cfg = model_api.model_config_from_dict(meta["model_config"])
-    obs_dim, act_dim = int(meta["obs_dim"]), int(meta["act_dim"])
-    steps = int(meta.get("query_len") or meta.get("train_config", {}).get("query_len") or 25)
-    template = _params_template(model_cfg, obs_dim, act_dim, steps)
+    model_cfg, obs_dim, act_dim, template = _stored_model(meta)
     if meta["format"] == MODEL_FORMAT:
         n = int(meta["n_param_leaves"])
         params = _fill_template(template, _read_leaves(path, n), meta_file, meta["param_paths"])
@@ -283,10 +280,15 @@ def reward_model_layout_matches(path: str) -> bool:
     """Whether a reward-model dir (or training checkpoint) holds the parameter tree this version builds
     for its config: False for a checkpoint of an older model layout, which a cache should rebuild."""
     meta = _read_meta(path, (MODEL_FORMAT, TRAIN_FORMAT))
+    return list(meta.get("param_paths", [])) == _leaf_paths(_stored_model(meta)[3])
+
+
+def _stored_model(meta: dict):
+    """(model_cfg, obs_dim, act_dim, params template) that a checkpoint's meta.json describes."""
     model_cfg = model_api.model_config_from_dict(meta["model_config"])
+    obs_dim, act_dim = int(meta["obs_dim"]), int(meta["act_dim"])
     steps = int(meta.get("query_len") or meta.get("train_config", {}).get("query_len") or 25)
-    template = _params_template(model_cfg, int(meta["obs_dim"]), int(meta["act_dim"]), steps)
-    return list(meta.get("param_paths", [])) == _leaf_paths(template)
+    return model_cfg, obs_dim, act_dim, _params_template(model_cfg, obs_dim, act_dim, steps)
 
 
 def _params_template(model_cfg, obs_dim: int, act_dim: int, steps: int):

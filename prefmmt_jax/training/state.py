@@ -53,8 +53,7 @@ def make_optimizer(train_cfg: RewardTrainConfig) -> optax.GradientTransformation
 def set_hyperparams(opt_state, train_cfg: RewardTrainConfig, hparams: RewardHparams, step):
     """The optimizer state with this update's learning rate (schedule at `step`) and weight decay."""
     hyper = dict(opt_state.hyperparams)
-    hyper["learning_rate"] = (jnp.asarray(hparams.lr, jnp.float32)
-                              * lr_multiplier(step, train_cfg, hparams)).astype(jnp.float32)
+    hyper["learning_rate"] = _lr_at(train_cfg, hparams, step)
     if "weight_decay" in hyper:
         hyper["weight_decay"] = jnp.asarray(hparams.weight_decay, jnp.float32)
     return opt_state._replace(hyperparams=hyper)
@@ -62,8 +61,12 @@ def set_hyperparams(opt_state, train_cfg: RewardTrainConfig, hparams: RewardHpar
 
 def learning_rate(state: RewardTrainState, step=None) -> jax.Array:
     """The learning rate the next update (or update `step`) uses."""
-    step = state.step if step is None else step
-    return jnp.asarray(state.hparams.lr, jnp.float32) * lr_multiplier(step, state.train_cfg, state.hparams)
+    return _lr_at(state.train_cfg, state.hparams, state.step if step is None else step)
+
+
+def _lr_at(train_cfg: RewardTrainConfig, hparams: RewardHparams, step) -> jax.Array:
+    """Base lr times the schedule's factor at optimizer step `step`, float32."""
+    return (jnp.asarray(hparams.lr, jnp.float32) * lr_multiplier(step, train_cfg, hparams)).astype(jnp.float32)
 
 
 def init_state(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHparams, obs_dim: int,
