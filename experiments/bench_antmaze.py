@@ -1,9 +1,15 @@
-"""AntMaze MJX throughput: merged walls + restricted contacts vs the naive one-box-per-cell,
-every-pair baseline, measured in the same run; plus the time to build a dataset.
+"""AntMaze MJX throughput: the default physics (one box per wall cell + MJX's exact broad phase,
+ant-only contacts) vs the naive one-box-per-cell, every-pair baseline, measured in the same run;
+plus the time to build a dataset.
 
     python experiments/bench_antmaze.py            # GPU: 1024 and 4096 envs, medium and large
     python experiments/bench_antmaze.py --quick    # CPU smoke run: 8 envs, medium, few steps
     python experiments/bench_antmaze.py --batches 4096 --variants optimised naive --dataset-preset full
+    python experiments/bench_antmaze.py --isolate 150 --steps 20 ...   # each row in its own process
+
+Each row reports trace + lower, XLA compile and the first call separately (AOT), then times a
+second call. ``--isolate S`` runs every row in a child process killed after S seconds, so a row
+whose compile or run does not finish still leaves the others (and says that it timed out).
 
 `--dataset-preset full` times the collection of D4RL's 1M transitions (1000 lanes x 1000 steps, RK4,
 planner + goal-reacher network + noise) with a freshly initialised goal reacher: the same compute as
@@ -16,6 +22,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
+import sys
 import time
 
 import jax
@@ -24,14 +33,17 @@ import jax.numpy as jnp
 from prefmmt_jax.envs.antmaze import make_antmaze
 
 VARIANTS = {
-    "optimised": {"walls": "merged", "contacts": "restricted"},
+    "optimised": {"walls": "cells", "contacts": "restricted"},      # the defaults
     "naive": {"walls": "naive", "contacts": "all"},
 }
-# Extra levers, measured on the GPU run only (not the defaults): cap the contacts kept per step, and
-# wall contacts for the torso and feet only.
+# Other levers (not the defaults): long merged boxes without a broad phase (session 2's default),
+# fewer solver iterations (changes the physics a little), Euler at 4x the frames, contact caps.
 EXTRA_VARIANTS = {
-    "optimised+cap32": {"walls": "merged", "contacts": "restricted", "max_contact_points": 32},
-    "feet_and_torso": {"walls": "merged", "contacts": "feet_and_torso"},
+    "merged": {"walls": "merged", "contacts": "restricted"},
+    "cells+it4": {"walls": "cells", "contacts": "restricted", "solver": {"iterations": 4, "ls_iterations": 8}},
+    "cells+euler": {"walls": "cells", "contacts": "restricted", "integrator": "euler"},
+    "optimised+cap32": {"walls": "cells", "contacts": "restricted", "max_contact_points": 32},
+    "feet_and_torso": {"walls": "cells", "contacts": "feet_and_torso"},
 }
 
 
@@ -50,19 +62,46 @@ def bench_env(maze: str, n_envs: int, n_steps: int, variant: str, seed: int = 0)
         states, xs = jax.lax.scan(body, states, jax.random.split(act_key, n_steps))
         return xs
 
-    fn = jax.jit(rollout)
-    print(f"{maze:6s} {variant:9s} envs={n_envs:5d} compiling + first call ...", flush=True)
+    tag = f"{maze:6s} {variant:15s} envs={n_envs:5d}"
     t0 = time.time()
-    jax.block_until_ready(fn(jax.random.PRNGKey(seed)))
+    lowered = jax.jit(rollout).lower(jax.random.PRNGKey(seed))
+    lower_s = time.time() - t0
+    print(f"{tag} lowered in {lower_s:.1f}s; compiling ...", flush=True)
+    t0 = time.time()
+    compiled = lowered.compile()
     compile_s = time.time() - t0
-    print(f"{maze:6s} {variant:9s} envs={n_envs:5d} first call (compile) {compile_s:.1f}s", flush=True)
+    print(f"{tag} compiled in {compile_s:.1f}s; first call ...", flush=True)
     t0 = time.time()
-    out = jax.block_until_ready(fn(jax.random.PRNGKey(seed + 1)))
+    jax.block_until_ready(compiled(jax.random.PRNGKey(seed)))
+    first_s = time.time() - t0
+    print(f"{tag} first call {first_s:.1f}s; timed call ...", flush=True)
+    t0 = time.time()
+    out = jax.block_until_ready(compiled(jax.random.PRNGKey(seed + 1)))
     run_s = time.time() - t0
     if not bool(jnp.all(jnp.isfinite(out))):
         raise RuntimeError(f"non-finite states in {maze}/{variant}")
     return {"maze": maze, "variant": variant, "n_envs": n_envs, "n_steps": n_steps,
-            "compile_s": round(compile_s, 2), "steps_per_s": round(n_envs * n_steps / run_s, 1)}
+            "lower_s": round(lower_s, 2), "compile_s": round(compile_s, 2), "first_call_s": round(first_s, 2),
+            "steps_per_s": round(n_envs * n_steps / run_s, 1)}
+
+
+def bench_env_isolated(maze: str, n_envs: int, n_steps: int, variant: str, timeout_s: float):
+    """``bench_env`` in a child process, killed after ``timeout_s`` (its progress lines pass through)."""
+    cmd = [sys.executable, os.path.abspath(__file__), "--one", maze, str(n_envs), str(n_steps), variant]
+    t0 = time.time()
+    try:
+        proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, timeout=timeout_s)
+        lines = proc.stdout.splitlines()
+    except subprocess.TimeoutExpired as err:
+        out = err.stdout.decode() if isinstance(err.stdout, bytes) else (err.stdout or "")
+        print(out, end="", flush=True)
+        return {"maze": maze, "variant": variant, "n_envs": n_envs, "n_steps": n_steps, "steps_per_s": None,
+                "timed_out_after_s": round(time.time() - t0, 1), "last_progress": (out.strip().splitlines() or [""])[-1]}
+    for line in lines[:-1]:
+        print(line, flush=True)
+    if proc.returncode != 0 or not lines:
+        raise RuntimeError(f"{maze}/{variant} child failed (rc {proc.returncode})")
+    return json.loads(lines[-1])
 
 
 def bench_dataset(preset_name: str):
@@ -75,7 +114,7 @@ def bench_dataset(preset_name: str):
         params = TanhGaussianPolicy(hidden_dims=tuple(preset.sac.hidden_dims), action_dim=8).init_params(
             jax.random.PRNGKey(7), POLICY_OBS_SIZE)
     t0 = time.time()
-    data, attrs = collect_dataset("antmaze-medium-diverse", preset, jax.random.PRNGKey(0), params, progress=False)
+    data, attrs = collect_dataset("antmaze-medium-diverse", preset, jax.random.PRNGKey(0), params, progress=True)
     return {"preset": preset_name, "transitions": int(data["rewards"].shape[0]),
             "seconds": round(time.time() - t0, 2), "collect_seconds": attrs["collect_seconds"]}
 
@@ -88,34 +127,59 @@ def main(argv=None):
     parser.add_argument("--variants", nargs="+", default=None, choices=list(VARIANTS) + list(EXTRA_VARIANTS),
                         help="must include 'optimised' and 'naive' for the ratio")
     parser.add_argument("--dataset-preset", default=None, choices=["test", "tiny", "full"])
+    parser.add_argument("--steps", type=int, default=None, help="env steps per timed rollout (default 100)")
+    parser.add_argument("--isolate", type=float, default=None, metavar="SECONDS",
+                        help="run each row in a child process killed after SECONDS")
+    parser.add_argument("--skip-dataset", action="store_true", help="env rows only")
+    parser.add_argument("--dataset-only", action="store_true", help="the dataset collection only")
+    parser.add_argument("--one", nargs=4, metavar=("MAZE", "ENVS", "STEPS", "VARIANT"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.one:  # child of --isolate: one row, its JSON on the last line
+        maze, n_envs, n_steps, variant = args.one
+        print(json.dumps(bench_env(maze, int(n_envs), int(n_steps), variant)), flush=True)
+        return
     if args.quick:
         mazes, batches, n_steps, variants = ["medium"], [8], 5, list(VARIANTS)
     else:
         mazes, batches, n_steps = ["medium", "large"], [1024, 4096], 100
         variants = list(VARIANTS) + list(EXTRA_VARIANTS)
     mazes, batches, variants = args.mazes or mazes, args.batches or batches, args.variants or variants
-    if not {"optimised", "naive"} <= set(variants):
+    n_steps = args.steps or n_steps
+    if not args.dataset_only and not {"optimised", "naive"} <= set(variants):
         parser.error("--variants must include optimised and naive (the ratio's two sides)")
     dataset_preset = args.dataset_preset or "test"
     print(f"device: {jax.devices()[0].device_kind}; jax {jax.__version__}", flush=True)
     results = []
     ratios = {}
-    for maze in mazes:
+    for maze in ([] if args.dataset_only else mazes):
         for n_envs in batches:
             row = {}
             for variant in variants:
-                r = bench_env(maze, n_envs, n_steps, variant)
-                print(f"{maze:6s} {variant:9s} envs={n_envs:5d} compile={r['compile_s']:7.1f}s "
-                      f"env-steps/s={r['steps_per_s']:10.1f}", flush=True)
+                if args.isolate:
+                    r = bench_env_isolated(maze, n_envs, n_steps, variant, args.isolate)
+                else:
+                    r = bench_env(maze, n_envs, n_steps, variant)
+                if r["steps_per_s"] is None:
+                    print(f"{maze:6s} {variant:15s} envs={n_envs:5d} TIMED OUT after {r['timed_out_after_s']}s "
+                          f"(last: {r['last_progress']!r})", flush=True)
+                else:
+                    print(f"{maze:6s} {variant:15s} envs={n_envs:5d} lower={r['lower_s']:6.1f}s "
+                          f"compile={r['compile_s']:7.1f}s first={r['first_call_s']:6.1f}s "
+                          f"env-steps/s={r['steps_per_s']:10.1f}", flush=True)
                 results.append(r)
                 row[variant] = r["steps_per_s"]
-            ratio = row["optimised"] / row["naive"]
-            ratios[f"{maze}@{n_envs}"] = round(ratio, 2)
-            print(f"{maze:6s} envs={n_envs:5d} ratio optimised/naive = {ratio:.2f}x", flush=True)
-    dataset = bench_dataset(dataset_preset)
-    print(f"dataset collection ({dataset_preset} preset, {dataset['transitions']} transitions): "
-          f"{dataset['seconds']:.1f}s", flush=True)
+            if row["optimised"] and row["naive"]:
+                ratio = row["optimised"] / row["naive"]
+                ratios[f"{maze}@{n_envs}"] = round(ratio, 2)
+                print(f"{maze:6s} envs={n_envs:5d} ratio optimised/naive = {ratio:.2f}x", flush=True)
+            else:
+                ratios[f"{maze}@{n_envs}"] = None
+                print(f"{maze:6s} envs={n_envs:5d} ratio optimised/naive: n/a (a side timed out)", flush=True)
+    dataset = None
+    if not args.skip_dataset:
+        dataset = bench_dataset(dataset_preset)
+        print(f"dataset collection ({dataset_preset} preset, {dataset['transitions']} transitions): "
+              f"{dataset['seconds']:.1f}s", flush=True)
     print(json.dumps({"bench": "antmaze", "device": jax.devices()[0].platform, "quick": bool(args.quick),
                       "results": results, "ratio_optimised_over_naive": ratios, "dataset": dataset}))
 

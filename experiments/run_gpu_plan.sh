@@ -57,6 +57,10 @@ for step in $(for s in "$@"; do expand "$s"; done); do
       --presets it4_floor --plan full --max-seconds 140 ;;
     antmaze_large) wheels; run $step 540 python experiments/bench_antmaze.py --mazes large --batches 4096 \
       --variants optimised naive ;;
+    antmaze_probe) wheels
+      run antmaze_rows 360 python experiments/bench_antmaze.py --mazes medium --batches 1024 --steps 20 \
+        --isolate 170 --variants optimised naive --skip-dataset
+      run antmaze_dataset 200 python experiments/bench_antmaze.py --dataset-only --dataset-preset full ;;
     antmaze_medium_full) wheels; run $step 540 python experiments/bench_antmaze.py --mazes medium --batches 4096 \
       --variants optimised naive --dataset-preset full ;;
     sac_hopper) wheels; run $step 560 python experiments/bench_sac.py --tasks hopper ;;

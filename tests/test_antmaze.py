@@ -94,6 +94,56 @@ def test_model_contacts_are_restricted():
         assert (g1 in ant_ids) != (g2 in ant_ids), "only ant-vs-world pairs"
 
 
+def test_broad_phase_keeps_every_wall_contact():
+    """walls="cells" culls pairs with MJX's broad phase; it must find the same penetrations as the
+    same boxes checked pair by pair, for ant poses pressed against walls and corners."""
+    from mujoco import mjx
+
+    from prefmmt_jax.envs.antmaze import exact_broad_phase_pairs
+
+    culled, full = make_antmaze("medium", walls="cells"), make_antmaze("medium", walls="naive", contacts="restricted")
+    assert exact_broad_phase_pairs(culled.mj_model, 4.0) == 4 * 12           # 12 capsules, <= 4 boxes each
+    maze = culled.maze
+    rng = np.random.default_rng(0)
+    n = 256
+    cells = [maze.free_cells[i] for i in rng.integers(0, len(maze.free_cells), n)]
+    # torso near a corner of its free cell, so legs reach into up to three neighbouring cells
+    offsets = rng.choice([-1.0, 1.0], (n, 2)) * rng.uniform(1.0, 1.9, (n, 2))
+    qpos = np.tile(np.asarray(culled.init_qpos), (n, 1))
+    qpos[:, :2] = [np.asarray(maze.cell_to_xy(*c)) + o for c, o in zip(cells, offsets)]
+    qpos[:, 2] = rng.uniform(0.2, 0.8, n)
+    qpos[:, 3:7] = rng.normal(size=(n, 4))
+    qpos[:, 3:7] /= np.linalg.norm(qpos[:, 3:7], axis=1, keepdims=True)
+    qpos[:, 7:] = rng.uniform(-0.6, 0.6, (n, 8))
+
+    def contacts(env):
+        def one(q):
+            d = mjx.make_data(env.sys).replace(qpos=q)
+            c = mjx.collision(env.sys, mjx.kinematics(env.sys, d))._impl.contact
+            return c.dist, c.geom
+        return jax.jit(jax.vmap(one))(jnp.asarray(qpos, jnp.float32))
+
+    (dist_c, geom_c), (dist_f, geom_f) = contacts(culled), contacts(full)
+    assert dist_c.shape[1] < dist_f.shape[1] / 2                              # the narrow phase shrank
+    n_wall_hits = 0
+    for i in range(n):
+        hits_c = sorted((tuple(g), round(float(d), 4)) for d, g in zip(np.asarray(dist_c[i]), np.asarray(geom_c[i])) if d < 0)
+        hits_f = sorted((tuple(g), round(float(d), 4)) for d, g in zip(np.asarray(dist_f[i]), np.asarray(geom_f[i])) if d < 0)
+        assert hits_c == hits_f, f"pose {i}: culled {hits_c} vs every pair {hits_f}"
+        n_wall_hits += sum(culled.mj_model.geom(int(g[1])).name.startswith("wall_") for g, _ in hits_f)
+    assert n_wall_hits >= n, "the poses must press into walls for the check to mean anything"
+
+
+def test_broad_phase_refuses_boxes_too_large_for_its_bound():
+    from prefmmt_jax.envs.maze import Maze
+
+    small = Maze(make_maze("BIG_MAZE_TEST").grid, scaling=1.0)                     # 1 m cells: reach 0.75 + 0.36 > 1
+    with pytest.raises(PrefMMTInputError, match="broad phase"):
+        build_mj_model(small, "cells", "restricted")
+    with pytest.raises(PrefMMTInputError, match="ant-only contacts"):
+        make_antmaze("medium", walls="cells", contacts="all")
+
+
 def test_eval_goal_centres_and_bad_options():
     assert eval_goal_centre("medium") == (20.0, 20.0)
     assert eval_goal_centre("large") == (32.0, 24.0)

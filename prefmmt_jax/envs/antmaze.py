@@ -11,11 +11,14 @@ What matches D4RL (``d4rl_facts.md`` section 5):
   enforced by ``wrappers.EpisodeLimit``).
 
 What differs, and why:
-* Wall cells are merged into long boxes (``walls="merged"``, 13 boxes instead of 38 in medium,
-  16 instead of 62 in large) and the only contact pairs are ant-floor and ant-walls
-  (``contacts="restricted"``: D4RL's ant already had no self collisions); MJX evaluates every
-  candidate pair every step, so fewer boxes mean fewer narrow-phase calls and a smaller solver.
-  ``walls="naive"`` + ``contacts="all"`` is the one-box-per-cell, every-pair baseline.
+* Walls: one box per wall cell, as D4RL builds them, but MJX's broad phase (``max_geom_pairs``)
+  keeps only the 4 x 12 ant-wall pairs nearest by bounding sphere, a budget proven exact in
+  ``exact_broad_phase_pairs`` (``walls="cells"``, the default); and the only contact pairs are
+  ant-floor and ant-walls (``contacts="restricted"``: D4RL's ant already had no self collisions).
+  MJX runs the narrow phase on every candidate pair every step, so this is what makes walls cheap:
+  on an H100 at 1024 envs, 6.1x (medium) / 5.8x (large) the env-steps/s of the one-box-per-cell,
+  every-pair baseline (``walls="naive"`` + ``contacts="all"``); ``walls="merged"`` (13 / 16 long boxes
+  instead of 38 / 62, every pair checked) was session 2's lever and is about half as fast on CPU.
 * MJX has RK4 (``integrator="rk4"``, the default, as D4RL); ``integrator="euler"`` with a 4x
   smaller timestep and 4x the frames is offered as a same-cost alternative. MJX's contact solver
   is not MuJoCo 1.5's (mujoco-py), so trajectories are not bit-identical to D4RL's.
@@ -31,6 +34,7 @@ from typing import Any, Dict, Optional, Sequence, Tuple
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 from mujoco import mjx
 
 from prefmmt_jax.envs.base import EnvState, MjxEnv, MjxSolverConfig, as_float
@@ -66,7 +70,9 @@ class AntMazeConfig:
     # hand-picked G cells of the dataset map: "play"), "free" (every free cell: "diverse").
     goal_cells: str = "eval"
     goal: Optional[Tuple[float, float]] = None   # a fixed goal xy instead of sampling
-    walls: str = "merged"                 # "merged" | "naive" | "none" (open floor)
+    # "cells" (one box per wall cell + MJX's exact broad phase, the default), "merged" (long boxes,
+    # every pair), "naive" (one box per cell, every pair: D4RL's build), "none" (open floor).
+    walls: str = "cells"
     contacts: str = "restricted"          # "restricted" | "feet_and_torso" | "all"
     max_contact_points: Optional[int] = None
     integrator: str = "rk4"               # "rk4" (D4RL: 0.02 s x 5) | "euler" (0.005 s x 20)
@@ -80,7 +86,7 @@ class AntMazeConfig:
     def validate(self) -> "AntMazeConfig":
         choices = {
             "reward_type": ("sparse", "dense"), "start": ("origin", "free", "free_not_goal"),
-            "goal_cells": ("eval", "generation", "free"), "walls": ("merged", "naive", "none"),
+            "goal_cells": ("eval", "generation", "free"), "walls": ("cells", "merged", "naive", "none"),
             "contacts": ("restricted", "feet_and_torso", "all"), "integrator": ("rk4", "euler"),
         }
         for field, allowed in choices.items():
@@ -91,12 +97,17 @@ class AntMazeConfig:
             raise PrefMMTInputError("n_frames must be >= 1", field="n_frames")
         if self.timestep is not None and not self.timestep > 0:
             raise PrefMMTInputError("timestep must be > 0", field="timestep")
+        if self.walls == "cells" and self.contacts == "all":
+            # the broad phase's pair budget is per collision function, and ant self-collision pairs
+            # (capsule-capsule) are not bounded by the wall lattice
+            raise PrefMMTInputError("walls='cells' needs ant-only contacts", field="contacts",
+                                    expected="'restricted' or 'feet_and_torso' with walls='cells'")
         if self.episode_length < 1:
             raise PrefMMTInputError("episode_length must be >= 1", field="episode_length")
         return self
 
 
-def build_mj_model(maze: Maze, walls: str = "merged", contacts: str = "restricted",
+def build_mj_model(maze: Maze, walls: str = "cells", contacts: str = "restricted",
                    max_contact_points: Optional[int] = None, integrator: str = "rk4") -> mujoco.MjModel:
     """The ant + maze ``MjModel``: D4RL's ant with wall boxes added to the world body."""
     tree = ET.parse(ASSET_XML)
@@ -104,7 +115,7 @@ def build_mj_model(maze: Maze, walls: str = "merged", contacts: str = "restricte
     world = root.find("worldbody")
     if walls == "merged":
         boxes = maze.merged_wall_boxes()
-    elif walls == "naive":
+    elif walls in ("naive", "cells"):
         boxes = maze.naive_wall_boxes()
     else:  # "none": the open floor the low-level goal-reaching policy trains on
         boxes = []
@@ -134,16 +145,54 @@ def build_mj_model(maze: Maze, walls: str = "merged", contacts: str = "restricte
     if integrator == "euler":
         root.find("option").set("integrator", "Euler")
         root.find("option").set("timestep", "0.005")
+    numerics = {}
     if max_contact_points is not None:
+        numerics["max_contact_points"] = int(max_contact_points)
+    if walls == "cells":
+        numerics["max_geom_pairs"] = -1      # set below, once the geoms' bounding radii are known
+    if numerics:
         custom = root.find("custom")
         if custom is None:
             custom = ET.SubElement(root, "custom")
-        ET.SubElement(custom, "numeric", name="max_contact_points", data=str(int(max_contact_points)))
+        for name, value in numerics.items():
+            ET.SubElement(custom, "numeric", name=name, data=str(value))
     xml = ET.tostring(root, encoding="unicode")
     try:
-        return mujoco.MjModel.from_xml_string(xml)
+        model = mujoco.MjModel.from_xml_string(xml)
     except Exception as err:  # mujoco raises ValueError with the parser message
         raise PrefMMTInputError(f"cannot build the AntMaze model: {err}", file=ASSET_XML) from err
+    if walls == "cells":
+        set_exact_broad_phase(model, maze.scaling)
+    return model
+
+
+def exact_broad_phase_pairs(model: mujoco.MjModel, cell_size: float) -> int:
+    """How many ant-wall pairs per collision group MJX's broad phase must keep to drop no contact.
+
+    MJX's ``max_geom_pairs`` keeps, per collision function, the pairs nearest by bounding-sphere
+    distance |x1 - x2| - (r1 + r2). A pair in contact has that distance <= 0, so its box centre lies
+    within r_ant + r_box of the ant geom. Wall cells sit on a lattice of pitch ``cell_size``, and a
+    disc of radius < pitch holds at most 4 lattice points (5 need radius >= pitch), so each ant geom
+    has at most 4 candidate boxes; keeping 4 x (ant geoms in the largest group) pairs is exact.
+    """
+    walls = [g for g in range(model.ngeom) if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or "")
+             .startswith("wall_")]
+    ant = [g for g in range(model.ngeom) if model.geom_bodyid[g] != 0]   # every geom off the world body
+    if not walls or not ant:
+        return -1
+    reach = float(model.geom_rbound[walls].max() + model.geom_rbound[ant].max())
+    if not reach < cell_size:
+        raise PrefMMTInputError(f"wall boxes too large for the exact broad phase (reach {reach:.2f} m)",
+                                field="walls", expected=f"bounding radii summing to < the cell size {cell_size}")
+    per_type = np.bincount(model.geom_type[ant])
+    return int(4 * per_type.max())
+
+
+def set_exact_broad_phase(model: mujoco.MjModel, cell_size: float) -> int:
+    """Write ``exact_broad_phase_pairs`` into the model's ``max_geom_pairs`` numeric (in place)."""
+    k = exact_broad_phase_pairs(model, cell_size)
+    model.numeric_data[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_NUMERIC, "max_geom_pairs")] = k
+    return k
 
 
 class AntMazeEnv(MjxEnv):

@@ -59,7 +59,7 @@ TASKS = ("antmaze-medium-play", "antmaze-medium-diverse", "antmaze-large-play", 
 QUERY_LEN = 100
 POLICY_OBS_SIZE = 29          # ant obs without xy (27) + clipped goal vector (2)
 GOAL_CLIP = 5.0
-RECIPE_VERSION = "1"
+RECIPE_VERSION = "2"   # 2: AntMaze walls = one box per cell + exact broad phase
 
 
 # --------------------------------------------------------------------------------------------
