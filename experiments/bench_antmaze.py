@@ -6,6 +6,7 @@ plus the time to build a dataset.
     python experiments/bench_antmaze.py --quick    # CPU smoke run: 8 envs, medium, few steps
     python experiments/bench_antmaze.py --batches 4096 --variants optimised naive --dataset-preset full
     python experiments/bench_antmaze.py --isolate 150 --steps 20 ...   # each row in its own process
+    python experiments/bench_antmaze.py --goal-reacher full --max-chunks 100   # low-level SAC time
 
 Each row reports trace + lower, XLA compile and the first call separately (AOT), then times a
 second call. ``--isolate S`` runs every row in a child process killed after S seconds, so a row
@@ -29,8 +30,10 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from prefmmt_jax.envs.antmaze import make_antmaze
+from prefmmt_jax.generate.antmaze import get_preset
 
 VARIANTS = {
     "optimised": {"walls": "cells", "contacts": "restricted"},      # the defaults
@@ -105,7 +108,7 @@ def bench_env_isolated(maze: str, n_envs: int, n_steps: int, variant: str, timeo
 
 
 def bench_dataset(preset_name: str):
-    from prefmmt_jax.generate.antmaze import POLICY_OBS_SIZE, collect_dataset, get_preset
+    from prefmmt_jax.generate.antmaze import POLICY_OBS_SIZE, collect_dataset
     from prefmmt_jax.rl.networks import TanhGaussianPolicy
 
     preset = get_preset(preset_name)
@@ -117,6 +120,39 @@ def bench_dataset(preset_name: str):
     data, attrs = collect_dataset("antmaze-medium-diverse", preset, jax.random.PRNGKey(0), params, progress=True)
     return {"preset": preset_name, "transitions": int(data["rewards"].shape[0]),
             "seconds": round(time.time() - t0, 2), "collect_seconds": attrs["collect_seconds"]}
+
+
+def bench_goal_reacher(preset_name: str, max_chunks: int = None):
+    """Wall-clock of the low-level SAC (``GoalReachingAnt``, open floor) and its eval return, against
+    the freshly initialised actor's return measured in the same run (the ratio's baseline)."""
+    from prefmmt_jax.generate.antmaze import GoalReachingAnt
+    from prefmmt_jax.rl import sac as sac_lib
+
+    preset = get_preset(preset_name)
+    n_chunks = min(preset.sac_chunks, max_chunks or preset.sac_chunks)
+    env = GoalReachingAnt(physics=preset.physics(), episode_length=preset.goal_episode_length)
+    evaluate = sac_lib.make_evaluator(env, preset.sac, n_episodes=16, key=jax.random.PRNGKey(11))
+    init = sac_lib.init_sac(env, preset.sac, preset.sac_hparams, jax.random.PRNGKey(12))
+    untrained = float(np.mean(evaluate(init.actor_params)))
+    print(f"goal reacher ({preset_name}): untrained actor eval return {untrained:.1f}; training "
+          f"{n_chunks} chunks ...", flush=True)
+    t0 = time.time()
+
+    def report(state, rec):
+        print(f"  chunk {rec.index}: {time.time() - t0:7.1f}s, {rec.transitions} transitions, "
+              f"{rec.updates} updates, eval return {rec.eval_return:.1f}", flush=True)
+
+    _, records, _ = sac_lib.train_sac(env, preset.sac, preset.sac_hparams, jax.random.PRNGKey(13), n_chunks=n_chunks,
+                                      checkpoint_every=max(1, n_chunks // 10), evaluate=evaluate,
+                                      on_checkpoint=report, progress=False)
+    seconds = time.time() - t0
+    best = max(r.eval_return for r in records)
+    print(f"goal reacher: {seconds:.1f}s for {records[-1].transitions} transitions; best eval return {best:.1f} "
+          f"vs {untrained:.1f} untrained", flush=True)
+    return {"preset": preset_name, "chunks": n_chunks, "seconds": round(seconds, 1),
+            "transitions": records[-1].transitions, "updates": records[-1].updates,
+            "untrained_eval_return": round(untrained, 2), "best_eval_return": round(best, 2),
+            "eval_returns": [round(r.eval_return, 2) for r in records]}
 
 
 def main(argv=None):
@@ -132,11 +168,19 @@ def main(argv=None):
                         help="run each row in a child process killed after SECONDS")
     parser.add_argument("--skip-dataset", action="store_true", help="env rows only")
     parser.add_argument("--dataset-only", action="store_true", help="the dataset collection only")
+    parser.add_argument("--goal-reacher", default=None, choices=["test", "tiny", "full"],
+                        help="instead: train that preset's low-level SAC goal reacher and time it")
+    parser.add_argument("--max-chunks", type=int, default=None, help="cap the goal reacher's SAC chunks")
     parser.add_argument("--one", nargs=4, metavar=("MAZE", "ENVS", "STEPS", "VARIANT"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.one:  # child of --isolate: one row, its JSON on the last line
         maze, n_envs, n_steps, variant = args.one
         print(json.dumps(bench_env(maze, int(n_envs), int(n_steps), variant)), flush=True)
+        return
+    if args.goal_reacher:
+        print(f"device: {jax.devices()[0].device_kind}; jax {jax.__version__}", flush=True)
+        print(json.dumps({"bench": "antmaze_goal_reacher", "device": jax.devices()[0].platform,
+                          **bench_goal_reacher(args.goal_reacher, args.max_chunks)}))
         return
     if args.quick:
         mazes, batches, n_steps, variants = ["medium"], [8], 5, list(VARIANTS)

@@ -4,12 +4,13 @@
 #
 #   bash experiments/run_gpu_plan.sh rt_prefmmt iql antmaze_large   # steps run in the order given
 #
-# Steps: rt_prefmmt, rt_prefmmt_rbg, rt_pt (group: reward), iql (tree vs flat Adam, bf16, vmapped),
-# mjx_hopper, mjx_walker2d (group: mjx), antmaze_large, antmaze_medium_full (group: antmaze; the
-# latter times the 1M-transition collection), sac_hopper (SAC to expert), datasets (full preset
-# build), sharding (several GPUs). MJX steps install the wheels in .whl/ (mujoco, mujoco-mjx, ...).
-# Limits come from measured times (BENCHMARKS.md): one AntMaze step needs a call of its own (its
-# first compile on an H100 took longer than 170 s), as do sac_hopper and datasets.
+# Steps: antmaze_probe (medium rows at 1024 envs + the 1M-transition collection), antmaze_goal_reacher
+# (the full preset's low-level SAC), antmaze_solver (solver / integrator levers), rt_prefmmt,
+# rt_prefmmt_rbg, rt_pt (group: reward), iql (tree vs flat Adam, bf16, vmapped), mjx_hopper,
+# mjx_walker2d (group: mjx), antmaze_large, antmaze_medium_full (group: antmaze, 4096 envs),
+# sac_hopper (SAC to expert), datasets (full preset build), sharding (several GPUs). MJX steps install
+# the wheels in .whl/ (mujoco, mujoco-mjx, ...). Limits come from measured times (BENCHMARKS.md):
+# sac_hopper, datasets and antmaze_goal_reacher each need a call of their own.
 set -o pipefail
 cd "$(dirname "$0")/.."
 LOGS="${OUT:-gpu_logs}"
@@ -61,6 +62,9 @@ for step in $(for s in "$@"; do expand "$s"; done); do
       run antmaze_rows 360 python experiments/bench_antmaze.py --mazes medium --batches 1024 --steps 20 \
         --isolate 170 --variants optimised naive --skip-dataset
       run antmaze_dataset 200 python experiments/bench_antmaze.py --dataset-only --dataset-preset full ;;
+    antmaze_goal_reacher) wheels; run $step 560 python experiments/bench_antmaze.py --goal-reacher full ;;
+    antmaze_solver) wheels; run $step 400 python experiments/bench_antmaze.py --mazes medium --batches 1024 4096 \
+      --steps 20 --isolate 95 --variants optimised naive cells+it4 cells+euler --skip-dataset ;;
     antmaze_medium_full) wheels; run $step 540 python experiments/bench_antmaze.py --mazes medium --batches 4096 \
       --variants optimised naive --dataset-preset full ;;
     sac_hopper) wheels; run $step 560 python experiments/bench_sac.py --tasks hopper ;;
