@@ -95,8 +95,9 @@ def test_model_contacts_are_restricted():
 
 
 def test_broad_phase_keeps_every_wall_contact():
-    """walls="cells" culls pairs with MJX's broad phase; it must find the same penetrations as the
-    same boxes checked pair by pair, for ant poses pressed against walls and corners."""
+    """walls="cells" culls pairs with MJX's broad phase; it must find the same active contacts
+    (distance below the margin) as the same boxes checked pair by pair, for ant poses pressed
+    against walls and corners."""
     from mujoco import mjx
 
     from prefmmt_jax.envs.antmaze import exact_broad_phase_pairs
@@ -125,10 +126,13 @@ def test_broad_phase_keeps_every_wall_contact():
 
     (dist_c, geom_c), (dist_f, geom_f) = contacts(culled), contacts(full)
     assert dist_c.shape[1] < dist_f.shape[1] / 2                              # the narrow phase shrank
+    margin = float(culled.mj_model.geom_margin.max())                      # contacts are active below it
     n_wall_hits = 0
     for i in range(n):
-        hits_c = sorted((tuple(g), round(float(d), 4)) for d, g in zip(np.asarray(dist_c[i]), np.asarray(geom_c[i])) if d < 0)
-        hits_f = sorted((tuple(g), round(float(d), 4)) for d, g in zip(np.asarray(dist_f[i]), np.asarray(geom_f[i])) if d < 0)
+        hits_c = sorted((tuple(g), round(float(d), 4)) for d, g in zip(np.asarray(dist_c[i]), np.asarray(geom_c[i]))
+                        if d < margin)
+        hits_f = sorted((tuple(g), round(float(d), 4)) for d, g in zip(np.asarray(dist_f[i]), np.asarray(geom_f[i]))
+                        if d < margin)
         assert hits_c == hits_f, f"pose {i}: culled {hits_c} vs every pair {hits_f}"
         n_wall_hits += sum(culled.mj_model.geom(int(g[1])).name.startswith("wall_") for g, _ in hits_f)
     assert n_wall_hits >= n, "the poses must press into walls for the check to mean anything"
@@ -137,7 +141,7 @@ def test_broad_phase_keeps_every_wall_contact():
 def test_broad_phase_refuses_boxes_too_large_for_its_bound():
     from prefmmt_jax.envs.maze import Maze
 
-    small = Maze(make_maze("BIG_MAZE_TEST").grid, scaling=1.0)                     # 1 m cells: reach 0.75 + 0.36 > 1
+    small = Maze(make_maze("BIG_MAZE_TEST").grid, scaling=1.0)   # 1 m cells: reach 0.75 + 0.36 + 0.01 > 1
     with pytest.raises(PrefMMTInputError, match="broad phase"):
         build_mj_model(small, "cells", "restricted")
     with pytest.raises(PrefMMTInputError, match="ant-only contacts"):

@@ -170,17 +170,18 @@ def exact_broad_phase_pairs(model: mujoco.MjModel, cell_size: float) -> int:
     """How many ant-wall pairs per collision group MJX's broad phase must keep to drop no contact.
 
     MJX's ``max_geom_pairs`` keeps, per collision function, the pairs nearest by bounding-sphere
-    distance |x1 - x2| - (r1 + r2). A pair in contact has that distance <= 0, so its box centre lies
-    within r_ant + r_box of the ant geom. Wall cells sit on a lattice of pitch ``cell_size``, and a
-    disc of radius < pitch holds at most 4 lattice points (5 need radius >= pitch), so each ant geom
-    has at most 4 candidate boxes; keeping 4 x (ant geoms in the largest group) pairs is exact.
+    distance |x1 - x2| - (r1 + r2), a lower bound of the true distance. A contact is active below the
+    geoms' margin, so an active pair has its box centre within r_ant + r_box + margin of the ant geom.
+    Wall cells sit on a lattice of pitch ``cell_size``, and a disc of radius < pitch holds at most 4
+    lattice points (5 need radius >= pitch), so each ant geom has at most 4 candidate boxes; keeping
+    4 x (ant geoms in the largest group) pairs is exact.
     """
     walls = [g for g in range(model.ngeom) if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or "")
              .startswith("wall_")]
     ant = [g for g in range(model.ngeom) if model.geom_bodyid[g] != 0]   # every geom off the world body
     if not walls or not ant:
         return -1
-    reach = float(model.geom_rbound[walls].max() + model.geom_rbound[ant].max())
+    reach = float(model.geom_rbound[walls].max() + model.geom_rbound[ant].max() + model.geom_margin.max())
     if not reach < cell_size:
         raise PrefMMTInputError(f"wall boxes too large for the exact broad phase (reach {reach:.2f} m)",
                                 field="walls", expected=f"bounding radii summing to < the cell size {cell_size}")
