@@ -261,7 +261,7 @@ def test_config_selection_and_sources(monkeypatch):
         tcfg.Table1Config(data_source="pt_d4rl").source_for("hopper-medium-replay")
     quick = tcfg.preset_config("quick")
     assert set(quick.methods) == set(tcfg.METHODS) and quick.num_query == 100
-    assert "drawer-open" in quick.tasks and "hopper-medium-replay" in quick.tasks
+    assert quick.tasks == ("hopper-medium-replay", "button-press")
     full = tcfg.preset_config("full")
     assert full.iql_updates == 1_000_000 and full.reward_epochs == 10_000 and len(full.tasks) == 12
     assert full.eval_schedule("antmaze-large-play") == tcfg.EvalSchedule(100_000, 100)

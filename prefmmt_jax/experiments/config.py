@@ -201,7 +201,10 @@ class Table1Config:
         return fp
 
 
-QUICK_TASKS = ("hopper-medium-replay", "drawer-open")
+# One locomotion and one MetaWorld task. button-press, because at the quick budget (2000 IQL updates)
+# drawer-open stayed at 0 % success for every column (session 3), which tells a reader nothing;
+# button-press spreads the columns (0 to 100 %, session 4).
+QUICK_TASKS = ("hopper-medium-replay", "button-press")
 
 
 def preset_config(preset: str = "full", **overrides) -> Table1Config:
