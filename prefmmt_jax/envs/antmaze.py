@@ -97,11 +97,6 @@ class AntMazeConfig:
             raise PrefMMTInputError("n_frames must be >= 1", field="n_frames")
         if self.timestep is not None and not self.timestep > 0:
             raise PrefMMTInputError("timestep must be > 0", field="timestep")
-        if self.walls == "cells" and self.contacts == "all":
-            # the broad phase's pair budget is per collision function, and ant self-collision pairs
-            # (capsule-capsule) are not bounded by the wall lattice
-            raise PrefMMTInputError("walls='cells' needs ant-only contacts", field="contacts",
-                                    expected="'restricted' or 'feet_and_torso' with walls='cells'")
         if self.episode_length < 1:
             raise PrefMMTInputError("episode_length must be >= 1", field="episode_length")
         return self
@@ -110,6 +105,11 @@ class AntMazeConfig:
 def build_mj_model(maze: Maze, walls: str = "cells", contacts: str = "restricted",
                    max_contact_points: Optional[int] = None, integrator: str = "rk4") -> mujoco.MjModel:
     """The ant + maze ``MjModel``: D4RL's ant with wall boxes added to the world body."""
+    if walls == "cells" and contacts == "all":
+        # the broad phase's pair budget is per collision function, and ant self-collision pairs
+        # (capsule-capsule) are not bounded by the wall lattice
+        raise PrefMMTInputError("walls='cells' needs ant-only contacts", field="contacts",
+                                expected="'restricted' or 'feet_and_torso' with walls='cells'")
     tree = ET.parse(ASSET_XML)
     root = tree.getroot()
     world = root.find("worldbody")
