@@ -145,3 +145,20 @@ def test_rollout_modes_and_determinism():
     assert np.allclose(np.asarray(t_uni["log_probs"]), -np.log(2.0))
     rets = sac.first_episode_returns(t_det)
     assert rets.shape == (4,)
+
+
+def test_initial_state_can_be_donated():
+    """The train step donates its state, and XLA refuses to donate one buffer twice. The target
+    critic starts equal to the critic, so it must start as a copy, not the same arrays."""
+    state = sac.init_sac(PointMass(), CONFIG, sac.SACHparams(), jax.random.PRNGKey(3))
+    pointers = [leaf.unsafe_buffer_pointer() for leaf in jax.tree.leaves(state)]
+    assert len(set(pointers)) == len(pointers)
+    np.testing.assert_array_equal(*(np.asarray(jax.tree.leaves(p)[0])
+                                    for p in (state.critic_params, state.target_critic_params)))
+    shared = jnp.ones(3)
+    fixed = sac.unaliased({"a": shared, "b": shared, "c": 1.0})
+    assert fixed["a"] is shared and fixed["b"] is not shared and fixed["c"] == 1.0
+    donate = jax.jit(lambda t: jax.tree.map(lambda x: x + 1, t), donate_argnums=0)
+    with pytest.raises(Exception, match="donate the same buffer twice"):
+        donate({"a": shared, "b": shared})
+    np.testing.assert_array_equal(np.asarray(donate({"a": fixed["b"]})["a"]), 2.0)

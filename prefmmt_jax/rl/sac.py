@@ -174,12 +174,39 @@ def init_sac(env: Env, config: SACConfig, hparams: SACHparams, key: jax.Array,
         pointer=jnp.zeros((), jnp.int32),
         rows_written=jnp.zeros((), jnp.int32),
     )
-    return SACState(
+    return unaliased(SACState(
         actor_params=actor_params, critic_params=critic_params, target_critic_params=critic_params,
         log_alpha=log_alpha, actor_opt=_ADAM.init(actor_params), critic_opt=_ADAM.init(critic_params),
         alpha_opt=_ADAM.init(log_alpha), buffer=buffer, env_state=env_state,
         episode_return=jnp.zeros((n,), jnp.float32), rng=run_key,
-        env_steps=jnp.zeros((), jnp.int32), updates=jnp.zeros((), jnp.int32))
+        env_steps=jnp.zeros((), jnp.int32), updates=jnp.zeros((), jnp.int32)))
+
+
+def _buffer_id(leaf) -> Any:
+    try:
+        return leaf.unsafe_buffer_pointer()
+    except Exception:  # not a single-device jax.Array (numpy, sharded): identity is the best we have
+        return id(leaf)
+
+
+def unaliased(tree):
+    """``tree`` with every leaf that shares a device buffer with an earlier leaf copied.
+
+    The train step donates its state; XLA refuses to donate one buffer twice ("Attempt to donate the
+    same buffer twice"), which is what the target critic starting as the critic's own arrays would
+    be. The CPU backend ignores donation, so only the GPU would notice."""
+    seen = set()
+
+    def fresh(leaf):
+        if not isinstance(leaf, jax.Array):
+            return leaf
+        key = _buffer_id(leaf)
+        if key in seen:
+            return jnp.copy(leaf)
+        seen.add(key)
+        return leaf
+
+    return jax.tree.map(fresh, tree)
 
 
 def _sample_batch(buffer: ReplayBuffer, key: jax.Array, batch_size: int):
@@ -296,8 +323,9 @@ def _train_step(state: SACState, hparams: SACHparams, benv: Env, config: SACConf
 
 
 def _donate():
-    # Donating the state lets XLA update the buffer in place; the CPU backend ignores it (with a warning).
-    return (0,) if jax.default_backend() != "cpu" else ()
+    # Donating the state lets XLA update the buffer in place. Every backend honours it (the CPU one
+    # too, since jax 0.4.x), so the tests run the same donation the GPU does.
+    return (0,)
 
 
 def make_chunk_fn(env: Env, config: SACConfig) -> Callable[[SACState, SACHparams], Tuple[SACState, Dict]]:
@@ -552,4 +580,4 @@ def train_sac(env: Env, config: SACConfig, hparams: SACHparams, key: jax.Array, 
 __all__ = ["SACConfig", "SACHparams", "SACState", "ReplayBuffer", "init_sac", "sac_update",
            "make_chunk_fn", "make_step_fn", "make_rollout_fn", "make_evaluator", "train_sac",
            "export_buffer", "lanes_to_rows", "first_episode_returns", "save_agent", "load_actor_params",
-           "batched_env", "CheckpointRecord", "MODE_SAMPLE", "MODE_DETERMINISTIC", "MODE_UNIFORM"]
+           "batched_env", "unaliased", "CheckpointRecord", "MODE_SAMPLE", "MODE_DETERMINISTIC", "MODE_UNIFORM"]
