@@ -129,6 +129,9 @@ def bench_goal_reacher(preset_name: str, max_chunks: int = None):
     from prefmmt_jax.rl import sac as sac_lib
 
     preset = get_preset(preset_name)
+    if preset.controller != "sac":
+        raise SystemExit(f"--goal-reacher {preset_name}: that preset has no low-level SAC "
+                         f"(controller {preset.controller!r}); use tiny or full")
     n_chunks = min(preset.sac_chunks, max_chunks or preset.sac_chunks)
     env = GoalReachingAnt(physics=preset.physics(), episode_length=preset.goal_episode_length)
     evaluate = sac_lib.make_evaluator(env, preset.sac, n_episodes=16, key=jax.random.PRNGKey(11))
@@ -144,7 +147,7 @@ def bench_goal_reacher(preset_name: str, max_chunks: int = None):
 
     _, records, _ = sac_lib.train_sac(env, preset.sac, preset.sac_hparams, jax.random.PRNGKey(13), n_chunks=n_chunks,
                                       checkpoint_every=max(1, n_chunks // 10), evaluate=evaluate,
-                                      on_checkpoint=report, progress=False)
+                                      on_checkpoint=report, progress=True, desc="goal reacher SAC")
     seconds = time.time() - t0
     best = max(r.eval_return for r in records)
     print(f"goal reacher: {seconds:.1f}s for {records[-1].transitions} transitions; best eval return {best:.1f} "
@@ -168,7 +171,7 @@ def main(argv=None):
                         help="run each row in a child process killed after SECONDS")
     parser.add_argument("--skip-dataset", action="store_true", help="env rows only")
     parser.add_argument("--dataset-only", action="store_true", help="the dataset collection only")
-    parser.add_argument("--goal-reacher", default=None, choices=["test", "tiny", "full"],
+    parser.add_argument("--goal-reacher", default=None, choices=["tiny", "full"],
                         help="instead: train that preset's low-level SAC goal reacher and time it")
     parser.add_argument("--max-chunks", type=int, default=None, help="cap the goal reacher's SAC chunks")
     parser.add_argument("--one", nargs=4, metavar=("MAZE", "ENVS", "STEPS", "VARIANT"), help=argparse.SUPPRESS)

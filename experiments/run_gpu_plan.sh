@@ -62,7 +62,7 @@ for step in $(for s in "$@"; do expand "$s"; done); do
       run antmaze_rows 360 python experiments/bench_antmaze.py --mazes medium --batches 1024 --steps 20 \
         --isolate 170 --variants optimised naive --skip-dataset
       run antmaze_dataset 200 python experiments/bench_antmaze.py --dataset-only --dataset-preset full ;;
-    antmaze_goal_reacher) wheels; run $step 560 python experiments/bench_antmaze.py --goal-reacher full ;;
+    antmaze_goal_reacher) wheels; run $step ${GOAL_REACHER_LIMIT:-560} python experiments/bench_antmaze.py --goal-reacher full ;;
     antmaze_solver) wheels; run $step 400 python experiments/bench_antmaze.py --mazes medium --batches 1024 4096 \
       --steps 20 --isolate 95 --variants optimised naive cells+it4 cells+euler --skip-dataset ;;
     antmaze_medium_full) wheels; run $step 540 python experiments/bench_antmaze.py --mazes medium --batches 4096 \
