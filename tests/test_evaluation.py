@@ -102,3 +102,64 @@ def test_metaworld_evaluate_success_rate():
     assert res.normalized_score == 0.0 and res.success_rate == 0.0
     with pytest.raises(PrefMMTInputError, match="field 'n_episodes'"):
         evaluation.evaluate(zero_policy, "button-press", 0, jax.random.PRNGKey(0), 1.0)
+
+
+class FallingCounter:
+    """Pure-JAX env whose episode ends (``done``) after a per-episode horizon drawn at reset in
+    [3, 12]; reward = action + 1 each step. A cheap stand-in for a policy that falls early."""
+    episode_length = 30
+    observation_size = 1
+    action_size = 1
+
+    def reset(self, key):
+        from prefmmt_jax.envs.base import EnvState
+        horizon = jax.random.randint(key, (), 3, 13)
+        zero = jnp.zeros(())
+        return EnvState(pipeline_state=jnp.zeros((), jnp.int32), obs=jnp.zeros((1,)), reward=zero,
+                        done=zero, truncated=zero, metrics={}, info={"horizon": horizon})
+
+    def step(self, state, action):
+        t = state.pipeline_state + 1
+        done = (t >= state.info["horizon"]).astype(jnp.float32)
+        return state.replace(pipeline_state=t, obs=jnp.full((1,), t, jnp.float32),
+                             reward=action[0] + 1.0, done=done)
+
+
+def test_mjx_rollout_stops_once_every_episode_ended():
+    """The while-loop rollout gives the numbers of stepping to the limit, and stops at the longest
+    episode (also under vmap over runs, where it stops at the longest of all runs)."""
+    from prefmmt_jax.envs import evaluation
+
+    env = FallingCounter()
+    policy = lambda params, obs: jnp.tanh(obs * params["w"])  # noqa: E731
+    rollout = evaluation.mjx_rollout_fn(env, policy, 5, env.episode_length)
+    params = {"w": jnp.full((1,), 0.3)}
+    key = jax.random.PRNGKey(4)
+    returns, lengths, success, steps = rollout(params, key)
+
+    # reference: step every env to the limit, masking after its end
+    states = [env.reset(k) for k in jax.random.split(key, 5)]
+    ref_ret, ref_len = [], []
+    for s in states:
+        total, n, alive = 0.0, 0, True
+        for _ in range(env.episode_length):
+            s = env.step(s, policy(params, s.obs))
+            if alive:
+                total, n = total + float(s.reward), n + 1
+                alive = not bool(s.done > 0)
+        ref_ret.append(total)
+        ref_len.append(n)
+    np.testing.assert_allclose(np.asarray(returns), ref_ret, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(lengths), ref_len)
+    assert success is None
+    assert int(steps) == max(ref_len) < env.episode_length
+    assert min(ref_len) < max(ref_len)  # the early-ended lanes really were masked while others ran
+
+    keys = jax.random.split(jax.random.PRNGKey(9), 3)
+    many = {"w": jnp.full((3, 1), 0.3)}
+    v_ret, v_len, _, v_steps = jax.jit(jax.vmap(rollout))(many, keys)
+    for r in range(3):
+        one_ret, one_len, _, _ = rollout({"w": many["w"][r]}, keys[r])
+        np.testing.assert_allclose(np.asarray(v_ret[r]), np.asarray(one_ret), rtol=1e-6)
+        np.testing.assert_array_equal(np.asarray(v_len[r]), np.asarray(one_len))
+    assert int(np.max(v_steps)) == int(np.max(v_len)) and int(np.max(v_len)) <= 12

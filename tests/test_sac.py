@@ -143,8 +143,17 @@ def test_rollout_modes_and_determinism():
     # uniform actions spread over [-1, 1]; their log-prob is log(1/2) per dim
     assert float(jnp.std(t_uni["actions"])) > 0.4
     assert np.allclose(np.asarray(t_uni["log_probs"]), -np.log(2.0))
-    rets = sac.first_episode_returns(t_det)
-    assert rets.shape == (4,)
+    # Chunked: a 10-step rollout called until every lane has ended an episode gives the first
+    # episodes of the one 45-step rollout (the carry threads the RNG), in either mode.
+    reset10, rollout10 = sac.make_rollout_fn(env, (16,), n_envs=4, n_steps=10)
+    for mode, traj in ((sac.MODE_DETERMINISTIC, t_det), (sac.MODE_UNIFORM, t_uni)):
+        rets = sac.run_first_episodes(rollout10, params, reset10(jax.random.PRNGKey(2)), mode, 45)
+        ref = np.asarray(traj["episode_returns"])
+        first = (~np.isnan(ref)).argmax(axis=0)
+        assert (~np.isnan(ref)).any(axis=0).all() and rets.shape == (4,)
+        np.testing.assert_allclose(rets, ref[first, np.arange(4)], rtol=1e-6)
+    with pytest.raises(PrefMMTInputError, match="finished no episode in 20 steps"):
+        sac.run_first_episodes(rollout10, params, reset10(jax.random.PRNGKey(2)), sac.MODE_DETERMINISTIC, 20)
 
 
 def test_initial_state_can_be_donated():

@@ -1,8 +1,9 @@
 """Policy evaluation: ``evaluate(policy_fn, task, n_episodes, key, params) -> EvalResult``.
 
 * MJX tasks (hopper, walker2d, antmaze-*): one jitted program -- ``vmap`` over ``n_episodes``
-  parallel envs inside a ``lax.scan`` over the episode length. An episode stops accumulating
-  reward / length once it terminates (its env keeps stepping, masked). The compiled rollout is
+  parallel envs inside a ``lax.while_loop`` over at most the episode length, which stops once every
+  episode has ended. An episode stops accumulating reward / length once it terminates (its env
+  keeps stepping, masked, while others run). The compiled rollout is
   cached per (env, policy_fn, n_episodes, steps): calling again with new ``params`` of the same
   shapes does not retrace (pass the same ``policy_fn`` object each time).
 * MetaWorld: a ``MetaWorldBatch`` of ``n_episodes`` CPU envs, policy jitted once.
@@ -68,7 +69,12 @@ def _cached_env(task: str, env_kwargs: Dict[str, Any]):
 
 
 def mjx_rollout_fn(env, policy_fn: PolicyFn, n_episodes: int, n_steps: int) -> Callable:
-    """The jitted ``rollout(params, key) -> (returns, lengths, success)`` (cached)."""
+    """The jitted ``rollout(params, key) -> (returns, lengths, success, steps)`` (cached).
+
+    A ``lax.while_loop`` that stops once every episode has ended (or after ``n_steps``): a policy
+    that falls after 100 steps costs 100 steps, not the episode limit. ``steps`` is how many were
+    simulated. Under ``vmap`` (the sweeps' batched evaluation) it runs until every run's episodes
+    have ended; the numbers are the same as stepping to ``n_steps``."""
     cache_key = (id(env), policy_fn, int(n_episodes), int(n_steps))
     hit = _ROLLOUT_CACHE.get(cache_key)
     if hit is not None and hit[0] is env:
@@ -80,10 +86,15 @@ def mjx_rollout_fn(env, policy_fn: PolicyFn, n_episodes: int, n_steps: int) -> C
         state = jax.vmap(env.reset)(jax.random.split(key, n_episodes))
         has_success = "success" in state.metrics
         zeros = jnp.zeros((n_episodes,), jnp.float32)
-        carry0 = (state, zeros, jnp.zeros((n_episodes,), jnp.int32), jnp.ones((n_episodes,), bool), zeros)
+        carry0 = (jnp.zeros((), jnp.int32), state, zeros, jnp.zeros((n_episodes,), jnp.int32),
+                  jnp.ones((n_episodes,), bool), zeros)
 
-        def body(carry, _):
-            state, ret, length, alive, success = carry
+        def running(carry):
+            t, _, _, _, alive, _ = carry
+            return (t < n_steps) & jnp.any(alive)
+
+        def body(carry):
+            t, state, ret, length, alive, success = carry
             action = policy_fn(params, state.obs)
             nxt = jax.vmap(env.step)(state, action)
             ret = ret + jnp.where(alive, nxt.reward, 0.0)
@@ -91,10 +102,10 @@ def mjx_rollout_fn(env, policy_fn: PolicyFn, n_episodes: int, n_steps: int) -> C
             if has_success:
                 success = jnp.maximum(success, jnp.where(alive, nxt.metrics["success"], 0.0))
             alive = alive & ~((nxt.done > 0) | (nxt.truncated > 0))
-            return (nxt, ret, length, alive, success), None
+            return t + 1, nxt, ret, length, alive, success
 
-        (_, ret, length, _, success), _ = jax.lax.scan(body, carry0, None, length=n_steps)
-        return ret, length, (success if has_success else None)
+        steps, _, ret, length, _, success = jax.lax.while_loop(running, body, carry0)
+        return ret, length, (success if has_success else None), steps
 
     fn = jax.jit(rollout)
     _ROLLOUT_CACHE[cache_key] = (env, fn)
@@ -158,7 +169,7 @@ def evaluate(policy_fn: PolicyFn, task: str, n_episodes: int, key: jax.Array, pa
     mjx_env = env if env is not None else _cached_env(name, env_kwargs)
     n_steps = int(max_steps) if max_steps is not None else int(mjx_env.episode_length)
     rollout = mjx_rollout_fn(mjx_env, policy_fn, int(n_episodes), n_steps)
-    returns, lengths, success = jax.device_get(rollout(params, key))
+    returns, lengths, success, _ = jax.device_get(rollout(params, key))
     returns = np.asarray(returns, np.float64)
     success = None if success is None else np.asarray(success, np.float64)
     return EvalResult(name, returns, np.asarray(lengths), success,

@@ -183,7 +183,7 @@ class RunEvaluator:
             params_p, _ = par.pad_runs(params_stacked, par.mesh_size(mesh))
             keys_p, _ = par.pad_runs(keys, par.mesh_size(mesh))
             params_p, keys_p = par.shard_runs((params_p, keys_p), mesh)
-            returns, lengths, success = jax.device_get(par.unpad(self._vmapped(params_p, keys_p), n_runs))
+            returns, lengths, success, _ = jax.device_get(par.unpad(self._vmapped(params_p, keys_p), n_runs))
             scores, extras = [], []
             for r in range(n_runs):
                 succ = None if success is None else np.asarray(success[r], np.float64)

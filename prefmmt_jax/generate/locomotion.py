@@ -67,10 +67,10 @@ def _env(task: str, preset: LocomotionPreset, env_factory: Optional[Callable] = 
 
 
 def _rollout_fns(task: str, preset: LocomotionPreset, env, n_envs: int):
-    key = ("rollout", task, preset.episode_length, tuple(preset.sac.hidden_dims), n_envs, id(env))
+    steps = min(preset.rollout_chunk_steps, preset.episode_length)
+    key = ("rollout", task, preset.episode_length, steps, tuple(preset.sac.hidden_dims), n_envs, id(env))
     if key not in _COMPILED:
-        _COMPILED[key] = sac.make_rollout_fn(env, preset.sac.hidden_dims, n_envs, preset.episode_length,
-                                             preset.episode_length)
+        _COMPILED[key] = sac.make_rollout_fn(env, preset.sac.hidden_dims, n_envs, steps, preset.episode_length)
     return _COMPILED[key]
 
 
@@ -100,7 +100,7 @@ def collect(task: str, preset: LocomotionPreset, env, actor_params, n_transition
     reset, rollout = _rollout_fns(task, preset, env, lanes)
     carry = reset(key)
     parts: List[Dict] = []
-    for _ in range(-(-steps // preset.episode_length)):
+    for _ in range(-(-steps // min(preset.rollout_chunk_steps, preset.episode_length))):
         carry, traj = rollout(actor_params, carry, jnp.int32(mode))
         parts.append(jax.device_get(traj))
     traj = {k: np.concatenate([p[k] for p in parts], axis=0)[:steps] for k in parts[0]}
@@ -250,8 +250,8 @@ def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str,
         params = actor_of(summary["expert_index"])
         out = {}
         for name, mode in (("random", sac.MODE_UNIFORM), ("expert", sac.MODE_DETERMINISTIC)):
-            _, traj = rollout(params, reset(ref_key), jnp.int32(mode))
-            out[name] = float(np.mean(sac.first_episode_returns(jax.device_get(traj))))
+            rets = sac.run_first_episodes(rollout, params, reset(ref_key), mode, preset.episode_length)
+            out[name] = float(np.mean(rets))
         entry = {"random": out["random"], "expert": out["expert"], "n_episodes": n_ep,
                  "preset": preset_name, "episode_length": preset.episode_length,
                  "note": ("random = uniform actions; expert = final SAC checkpoint, deterministic; "

@@ -36,6 +36,9 @@ class LocomotionPreset:
     episode_length: int = 1000    # D4RL's time limit (kept in every preset)
     medium_fraction: float = 1.0 / 3.0   # medium = checkpoint closest to this x final eval return
     reference_episodes: int = 10
+    # steps per compiled rollout call: collection calls it until it has its rows, evaluations until
+    # every lane has ended an episode (a policy that falls at step 200 costs 2 calls, not 10)
+    rollout_chunk_steps: int = 100
     policy_quality_note: str = ""
 
 

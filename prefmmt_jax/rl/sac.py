@@ -503,34 +503,43 @@ class CheckpointRecord:
     path: Optional[str]
 
 
-def make_evaluator(env: Env, config: SACConfig, n_episodes: int, key: jax.Array, rollout_fns=None):
+def make_evaluator(env: Env, config: SACConfig, n_episodes: int, key: jax.Array, rollout_fns=None,
+                   chunk_steps: int = 100):
     """``evaluate(actor_params) -> np.ndarray`` of ``n_episodes`` deterministic episode returns.
 
-    Uses the rollout function (compiled once; pass ``rollout_fns`` from ``make_rollout_fn`` with
-    ``n_episodes`` lanes and one episode length of steps to share it) with one lane per episode:
-    each lane's first finished episode is its evaluation episode."""
+    One lane per episode; each lane's first finished episode is its evaluation episode. Uses the
+    rollout function (compiled once; pass ``rollout_fns`` from ``make_rollout_fn`` with
+    ``n_episodes`` lanes to share it), called chunk by chunk until every lane has ended
+    (``run_first_episodes``), so a policy that falls early is evaluated in a few chunks."""
     length = config.episode_length or env.episode_length
     if rollout_fns is None:
-        rollout_fns = make_rollout_fn(env, config.hidden_dims, n_episodes, length, config.episode_length)
+        rollout_fns = make_rollout_fn(env, config.hidden_dims, n_episodes, min(chunk_steps, length),
+                                      config.episode_length)
     reset, rollout = rollout_fns
 
     def evaluate(actor_params):
-        carry = reset(key)
-        _, traj = rollout(actor_params, carry, jnp.int32(MODE_DETERMINISTIC))
-        return first_episode_returns(traj)
+        return run_first_episodes(rollout, actor_params, reset(key), MODE_DETERMINISTIC, length)
 
     return evaluate
 
 
-def first_episode_returns(traj) -> np.ndarray:
-    """Per lane, the return of its first finished episode (a rollout of one episode length)."""
-    rets = np.asarray(traj["episode_returns"])
-    ended = ~np.isnan(rets)
-    if not ended.any(axis=0).all():
-        raise PrefMMTInputError("an evaluation lane finished no episode", field="n_steps",
-                                expected=">= the episode length")
-    first = ended.argmax(axis=0)
-    return rets[first, np.arange(rets.shape[1])]
+def run_first_episodes(rollout, actor_params, carry, mode: int, max_steps: int) -> np.ndarray:
+    """Per lane, the return of its first finished episode: calls the compiled ``rollout`` chunk
+    until every lane has ended one, at most ``max_steps`` steps. Same numbers as one rollout of
+    ``max_steps`` steps (the carry threads the RNG), without simulating past the last end."""
+    first = None
+    steps = 0
+    while steps < max_steps:
+        carry, traj = rollout(actor_params, carry, jnp.int32(mode))
+        rets = np.asarray(traj["episode_returns"])[:max_steps - steps]
+        steps += rets.shape[0]
+        ended = ~np.isnan(rets)
+        chunk_first = np.where(ended.any(axis=0), rets[ended.argmax(axis=0), np.arange(rets.shape[1])], np.nan)
+        first = chunk_first if first is None else np.where(np.isnan(first), chunk_first, first)
+        if not np.isnan(first).any():
+            return first
+    raise PrefMMTInputError(f"an evaluation lane finished no episode in {max_steps} steps", field="n_steps",
+                            expected=">= the episode length")
 
 
 def train_sac(env: Env, config: SACConfig, hparams: SACHparams, key: jax.Array, n_chunks: int,
@@ -579,5 +588,5 @@ def train_sac(env: Env, config: SACConfig, hparams: SACHparams, key: jax.Array, 
 
 __all__ = ["SACConfig", "SACHparams", "SACState", "ReplayBuffer", "init_sac", "sac_update",
            "make_chunk_fn", "make_step_fn", "make_rollout_fn", "make_evaluator", "train_sac",
-           "export_buffer", "lanes_to_rows", "first_episode_returns", "save_agent", "load_actor_params",
+           "export_buffer", "lanes_to_rows", "run_first_episodes", "save_agent", "load_actor_params",
            "batched_env", "unaliased", "CheckpointRecord", "MODE_SAMPLE", "MODE_DETERMINISTIC", "MODE_UNIFORM"]
