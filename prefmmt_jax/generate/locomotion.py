@@ -67,7 +67,7 @@ def _env(task: str, preset: LocomotionPreset, env_factory: Optional[Callable] = 
 
 
 def _rollout_fns(task: str, preset: LocomotionPreset, env, n_envs: int):
-    steps = min(preset.rollout_chunk_steps, preset.episode_length)
+    steps = preset.rollout_call_steps
     key = ("rollout", task, preset.episode_length, steps, tuple(preset.sac.hidden_dims), n_envs, id(env))
     if key not in _COMPILED:
         _COMPILED[key] = sac.make_rollout_fn(env, preset.sac.hidden_dims, n_envs, steps, preset.episode_length)
@@ -100,7 +100,7 @@ def collect(task: str, preset: LocomotionPreset, env, actor_params, n_transition
     reset, rollout = _rollout_fns(task, preset, env, lanes)
     carry = reset(key)
     parts: List[Dict] = []
-    for _ in range(-(-steps // min(preset.rollout_chunk_steps, preset.episode_length))):
+    for _ in range(-(-steps // preset.rollout_call_steps)):
         carry, traj = rollout(actor_params, carry, jnp.int32(mode))
         parts.append(jax.device_get(traj))
     traj = {k: np.concatenate([p[k] for p in parts], axis=0)[:steps] for k in parts[0]}

@@ -41,6 +41,11 @@ class LocomotionPreset:
     rollout_chunk_steps: int = 100
     policy_quality_note: str = ""
 
+    @property
+    def rollout_call_steps(self) -> int:
+        """Steps one compiled rollout call runs (a chunk, never more than an episode)."""
+        return min(self.rollout_chunk_steps, self.episode_length)
+
 
 @dataclasses.dataclass(frozen=True)
 class MetaWorldPreset:

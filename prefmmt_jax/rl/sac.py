@@ -194,7 +194,7 @@ def unaliased(tree):
 
     The train step donates its state; XLA refuses to donate one buffer twice ("Attempt to donate the
     same buffer twice"), which is what the target critic starting as the critic's own arrays would
-    be. The CPU backend ignores donation, so only the GPU would notice."""
+    be."""
     seen = set()
 
     def fresh(leaf):
