@@ -142,7 +142,8 @@ def bench_goal_reacher(preset_name: str, max_chunks: int = None):
     t0 = time.time()
 
     def report(state, rec):
-        print(f"  chunk {rec.index}: {time.time() - t0:7.1f}s, {rec.transitions} transitions, "
+        chunk = rec.env_steps // preset.sac.steps_per_chunk  # rec.index counts checkpoints, not chunks
+        print(f"  chunk {chunk}/{n_chunks}: {time.time() - t0:7.1f}s, {rec.transitions} transitions, "
               f"{rec.updates} updates, eval return {rec.eval_return:.1f}", flush=True)
 
     _, records, _ = sac_lib.train_sac(env, preset.sac, preset.sac_hparams, jax.random.PRNGKey(13), n_chunks=n_chunks,
