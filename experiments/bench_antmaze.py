@@ -6,7 +6,7 @@ plus the time to build a dataset.
     python experiments/bench_antmaze.py --quick    # CPU smoke run: 8 envs, medium, few steps
     python experiments/bench_antmaze.py --batches 4096 --variants optimised naive --dataset-preset full
     python experiments/bench_antmaze.py --isolate 150 --steps 20 ...   # each row in its own process
-    python experiments/bench_antmaze.py --goal-reacher full --max-chunks 100   # low-level SAC time
+    python experiments/bench_antmaze.py --goal-reacher full --max-chunks 4     # low-level SAC time
 
 Each row reports trace + lower, XLA compile and the first call separately (AOT), then times a
 second call. ``--isolate S`` runs every row in a child process killed after S seconds, so a row
@@ -36,13 +36,14 @@ from prefmmt_jax.envs.antmaze import make_antmaze
 from prefmmt_jax.generate.antmaze import get_preset
 
 VARIANTS = {
-    "optimised": {"walls": "cells", "contacts": "restricted"},      # the defaults
-    "naive": {"walls": "naive", "contacts": "all"},
+    "optimised": {"walls": "cells", "contacts": "restricted"},      # the defaults (line search 8)
+    "naive": {"walls": "naive", "contacts": "all", "solver": {"ls_iterations": None}},  # + the XML's 50
 }
 # Other levers (not the defaults): long merged boxes without a broad phase (session 2's default),
 # fewer solver iterations (changes the physics a little), Euler at 4x the frames, contact caps.
 EXTRA_VARIANTS = {
     "merged": {"walls": "merged", "contacts": "restricted"},
+    "cells+ls50": {"walls": "cells", "contacts": "restricted", "solver": {"ls_iterations": None}},  # session 4's default
     "cells+it4": {"walls": "cells", "contacts": "restricted", "solver": {"iterations": 4, "ls_iterations": 8}},
     "cells+euler": {"walls": "cells", "contacts": "restricted", "integrator": "euler"},
     "optimised+cap32": {"walls": "cells", "contacts": "restricted", "max_contact_points": 32},
@@ -147,7 +148,7 @@ def bench_goal_reacher(preset_name: str, max_chunks: int = None):
               f"{rec.updates} updates, eval return {rec.eval_return:.1f}", flush=True)
 
     _, records, _ = sac_lib.train_sac(env, preset.sac, preset.sac_hparams, jax.random.PRNGKey(13), n_chunks=n_chunks,
-                                      checkpoint_every=max(1, n_chunks // 10), evaluate=evaluate,
+                                      checkpoint_every=max(1, n_chunks // 4), evaluate=evaluate,
                                       on_checkpoint=report, progress=True, desc="goal reacher SAC")
     seconds = time.time() - t0
     best = max(r.eval_return for r in records)
@@ -223,6 +224,9 @@ def main(argv=None):
             else:
                 ratios[f"{maze}@{n_envs}"] = None
                 print(f"{maze:6s} envs={n_envs:5d} ratio optimised/naive: n/a (a side timed out)", flush=True)
+            if row.get("optimised") and row.get("cells+ls50"):  # the line-search lever alone
+                print(f"{maze:6s} envs={n_envs:5d} ratio optimised/cells+ls50 = "
+                      f"{row['optimised'] / row['cells+ls50']:.2f}x", flush=True)
     dataset = None
     if not args.skip_dataset:
         dataset = bench_dataset(dataset_preset)

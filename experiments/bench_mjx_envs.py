@@ -3,12 +3,14 @@
 Every measurement steps ``VmapWrapper(AutoReset(EpisodeLimit(env)))`` with uniform random actions
 (auto-reset included, as in data collection). Two ways to drive it:
   * ``naive``: the baseline -- a Python loop calling a jitted batched ``step`` once per control
-    step, default solver settings;
+    step, the XML's solver settings (``xml``);
   * ``scan``: one jitted ``lax.scan`` over ``--steps`` control steps (actions drawn inside).
 Ratios are against the naive baseline measured in the same run, same env and batch size.
 
-Solver presets (``MjxSolverConfig``): ``default`` keeps the XML (Newton, 100 iterations, 50
-line-search, RK4) and is what the parity test checks; ``it4`` (Newton 4 / ls 8), ``cg4``
+Solver presets (``MjxSolverConfig``): ``xml`` keeps the XML (Newton, 100 iterations, 50
+line-search, RK4: the naive baseline); ``default`` is the library's default, the XML with 8
+line-search steps (the same trajectories, see ``MjxSolverConfig``), and is what the parity test
+checks; ``it4`` (Newton 4 / ls 8), ``cg4``
 (CG 4 / ls 8), ``it4_floor`` (+ robot-floor contacts only) keep RK4; ``it4_floor_euler`` also
 switches RK4 -> Euler (4x fewer force evaluations, but CHANGES the physics: not for data).
 
@@ -29,6 +31,7 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 PRESETS = {
+    "xml": dict(ls_iterations=None),
     "default": {},
     "it4": dict(solver="newton", iterations=4, ls_iterations=8),
     "cg4": dict(solver="cg", iterations=4, ls_iterations=8),
@@ -99,13 +102,13 @@ def measure(env_name, preset, batch, mode, steps, reps, impl):
 
 def plan(args):
     if args.quick:
-        return [("hopper", "default", args.batch_sizes[0], "naive"),
+        return [("hopper", "xml", args.batch_sizes[0], "naive"),
                 ("hopper", "it4_floor", args.batch_sizes[0], "scan")]
     runs = []
     big = max(args.batch_sizes)
     for env_name in args.envs:
         mid = sorted(args.batch_sizes)[len(args.batch_sizes) // 2]
-        runs.append((env_name, "default", mid, "naive"))
+        runs.append((env_name, "xml", mid, "naive"))
         if args.plan == "full":
             for b in args.batch_sizes:
                 for p in args.presets:

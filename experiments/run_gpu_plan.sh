@@ -4,7 +4,8 @@
 #
 #   bash experiments/run_gpu_plan.sh rt_prefmmt iql antmaze_large   # steps run in the order given
 #
-# Steps: antmaze_probe (medium rows at 1024 envs + the 1M-transition collection), antmaze_goal_reacher
+# Steps: line_search (MJX line search 8 vs the XML's 50 on the ant: speed and fidelity, 512 lanes),
+# antmaze_probe (medium rows at 1024 envs + the 1M-transition collection), antmaze_goal_reacher
 # (the full preset's low-level SAC), antmaze_solver (solver / integrator levers), rt_prefmmt,
 # rt_prefmmt_rbg, rt_pt (group: reward), iql (tree vs flat Adam, bf16, vmapped), mjx_hopper,
 # mjx_walker2d (group: mjx), antmaze_large, antmaze_medium_full (group: antmaze, 4096 envs),
@@ -53,9 +54,11 @@ for step in $(for s in "$@"; do expand "$s"; done); do
       run iql_flat 95 python experiments/bench_iql.py --dtypes bfloat16 --unrolls 4 --runs 256 --skip_cpl --flat_adam
       run iql_tree 35 python experiments/bench_iql.py --dtypes bfloat16 --unrolls 4 --runs none --skip_cpl ;;
     mjx_hopper) wheels; run $step 200 python experiments/bench_mjx_envs.py --envs hopper --batch-sizes 131072 \
-      --presets it4_floor it4_floor_euler --plan full --max-seconds 190 ;;
-    mjx_walker2d) wheels; run $step 150 python experiments/bench_mjx_envs.py --envs walker2d --batch-sizes 65536 \
-      --presets it4_floor --plan full --max-seconds 140 ;;
+      --presets default it4_floor --plan full --max-seconds 190 ;;
+    mjx_walker2d) wheels; run $step 200 python experiments/bench_mjx_envs.py --envs walker2d --batch-sizes 65536 \
+      --presets default --plan full --max-seconds 190 ;;
+    line_search) wheels; run $step 330 python experiments/bench_line_search.py --envs ant_floor antmaze \
+      --lanes 512 --ls 8 --steps 50 ;;
     antmaze_large) wheels; run $step 540 python experiments/bench_antmaze.py --mazes large --batches 4096 \
       --variants optimised naive ;;
     antmaze_probe) wheels
@@ -64,7 +67,7 @@ for step in $(for s in "$@"; do expand "$s"; done); do
       run antmaze_dataset 200 python experiments/bench_antmaze.py --dataset-only --dataset-preset full ;;
     antmaze_goal_reacher) wheels; run $step ${GOAL_REACHER_LIMIT:-560} python experiments/bench_antmaze.py --goal-reacher full ;;
     antmaze_solver) wheels; run $step 400 python experiments/bench_antmaze.py --mazes medium --batches 1024 4096 \
-      --steps 20 --isolate 95 --variants optimised naive cells+it4 cells+euler --skip-dataset ;;
+      --steps 20 --isolate 95 --variants optimised naive cells+ls50 cells+it4 --skip-dataset ;;
     antmaze_medium_full) wheels; run $step 540 python experiments/bench_antmaze.py --mazes medium --batches 4096 \
       --variants optimised naive --dataset-preset full ;;
     sac_hopper) wheels; run $step 560 python experiments/bench_sac.py --tasks hopper ;;

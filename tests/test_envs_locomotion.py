@@ -198,4 +198,25 @@ def test_solver_settings_reach_the_model():
     assert m.geom_contype[floor] == 0 and m.geom_conaffinity[floor] == 1
     default = make_locomotion("hopper").mj_model
     assert default.opt.iterations == 100 and default.opt.solver == mujoco.mjtSolver.mjSOL_NEWTON
+    assert default.opt.ls_iterations == 8   # ours; None keeps the XML's 50
+    assert make_locomotion("hopper", solver=MjxSolverConfig(ls_iterations=None)).mj_model.opt.ls_iterations == 50
     assert abs(make_locomotion("walker2d").dt - 0.008) < 1e-12
+
+
+def test_short_line_search_keeps_the_trajectories():
+    """The default 8 line-search steps give the XML's 50-step physics bit for bit: MJX computes all
+    of them under vmap, but the search has converged long before (the solver settings reaching the
+    model are checked above)."""
+    lanes, steps = 4, 60
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, lanes, 3), minval=-1.0, maxval=1.0)
+
+    def rollout(ls):
+        env = make_locomotion("hopper", solver=MjxSolverConfig(ls_iterations=ls))
+        start = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), lanes))
+
+        def body(state, action):
+            state = jax.vmap(env.step)(state, action)
+            return state, state.pipeline_state.qpos
+        return np.asarray(jax.jit(lambda s, a: jax.lax.scan(body, s, a)[1])(start, actions))
+
+    np.testing.assert_array_equal(rollout(8), rollout(None))

@@ -133,14 +133,19 @@ class MjxSolverConfig:
     """MJX solver settings (static: they change the compiled program).
 
     ``None`` keeps what the XML says (MuJoCo defaults: Newton, 100 iterations, 50 line-search
-    iterations). ``contacts="floor_only"`` keeps only robot-floor contact pairs (drops self
+    iterations). The one default we change is ``ls_iterations=8``: MJX runs its line search as a
+    fixed-length scan, and under ``vmap`` every one of the 50 steps is computed even though the
+    search converges in a few (MuJoCo's C solver stops there). At 8, trajectories equal the XML's
+    50 bit for bit on hopper and AntMaze samples and to float32 round-off on walker2d
+    (tests/test_envs_locomotion.py), and a step is about 2x cheaper on the CPU.
+    ``contacts="floor_only"`` keeps only robot-floor contact pairs (drops self
     collisions) -- a cheaper-physics option for benchmarks, not the default.
     ``impl`` is MJX's backend ("jax"; "warp" needs the ``warp-lang`` package and an NVIDIA GPU).
     """
 
     solver: Optional[str] = None            # "newton" | "cg"
     iterations: Optional[int] = None
-    ls_iterations: Optional[int] = None
+    ls_iterations: Optional[int] = 8         # None: the XML's (MuJoCo default 50)
     integrator: Optional[str] = None        # "euler" | "rk4" | "implicitfast"
     disableflags: Tuple[str, ...] = ()      # e.g. ("warmstart", "eulerdamp")
     contacts: str = "all"                   # "all" | "floor_only"

@@ -97,13 +97,16 @@ class AntMazePreset:
 
 
 PRESETS: Dict[str, AntMazePreset] = {
-    # 1000 lanes x 1 episode x 1000 steps = D4RL's 1M transitions. Low level: 2M SAC transitions.
+    # 1000 lanes x 1 episode x 1000 steps = D4RL's 1M transitions. Low level: 2M SAC transitions
+    # from 512 lanes (16 chunks x 250 steps), 1M updates (UTD 0.5). A GPU env step costs about the
+    # same at 64 lanes as at 1024 (latency-bound), and 64 lanes took 44 s a chunk on an H100
+    # (BENCHMARKS.md), 92 min in all; 512 lanes need 8x fewer sequential steps for the same data.
     "full": AntMazePreset(
         name="full", controller="sac", n_lanes=1000, episodes_per_lane=1,
-        sac=SACConfig(n_envs=64, buffer_rows=31_250, batch_size=256, hidden_dims=(256, 256),
-                      steps_per_chunk=250, updates_per_step=32, random_steps=200, learning_starts=10_000,
+        sac=SACConfig(n_envs=512, buffer_rows=4_000, batch_size=256, hidden_dims=(256, 256),
+                      steps_per_chunk=250, updates_per_step=256, random_steps=25, learning_starts=10_000,
                       episode_length=200),
-        sac_chunks=125, low_level_quality="SAC goal reacher after 2M transitions (GPU preset)"),
+        sac_chunks=16, low_level_quality="SAC goal reacher after 2M transitions (GPU preset)"),
     "tiny": AntMazePreset(
         name="tiny", controller="sac", n_lanes=4, episodes_per_lane=1, chunk_steps=250,
         sac=SACConfig(n_envs=8, buffer_rows=2_000, batch_size=128, hidden_dims=(64, 64),

@@ -14,6 +14,7 @@ import hashlib
 import json
 from typing import Any, Dict, Optional, Tuple
 
+from prefmmt_jax.envs.base import MjxSolverConfig
 from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.rl.sac import SACConfig, SACHparams
 
@@ -148,7 +149,10 @@ def _jsonable(obj: Any) -> Any:
 
 
 def recipe_dict(*parts: Any) -> Dict[str, Any]:
-    return {"version": RECIPE_VERSION, "parts": [_jsonable(p) for p in parts]}
+    # The MJX solver defaults shape every simulated piece without appearing in its preset, so a
+    # change of them (session 6: line search 8) must rebuild cached data.
+    return {"version": RECIPE_VERSION, "mjx_solver_defaults": _jsonable(MjxSolverConfig()),
+            "parts": [_jsonable(p) for p in parts]}
 
 
 def recipe_hash(*parts: Any) -> str:
