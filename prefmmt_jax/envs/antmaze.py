@@ -23,6 +23,9 @@ What differs, and why:
   smaller timestep and 4x the frames is offered as a same-cost alternative. MJX's contact solver
   is not MuJoCo 1.5's (mujoco-py), so trajectories are not bit-identical to D4RL's.
 * ``max_contact_points`` (MJX's custom numeric) can cap the contacts kept per step.
+* The Newton line search runs 8 steps, not the XML's 50 (``MjxSolverConfig``): MJX computes every
+  step for every lane under ``vmap``, and the search has converged before 8 (bit-identical
+  rollouts on the CPU).
 """
 from __future__ import annotations
 
