@@ -136,8 +136,9 @@ class MjxSolverConfig:
     iterations). The one default we change is ``ls_iterations=8``: MJX runs its line search as a
     fixed-length scan, and under ``vmap`` every one of the 50 steps is computed even though the
     search converges in a few (MuJoCo's C solver stops there). At 8, trajectories equal the XML's
-    50 bit for bit on hopper and AntMaze samples and to float32 round-off on walker2d
-    (tests/test_envs_locomotion.py), and a step is about 2x cheaper on the CPU.
+    50 bit for bit on hopper and AntMaze samples and to float32 round-off on walker2d (tested for
+    hopper; ``experiments/bench_line_search.py`` checks any env), and a step is about 2x cheaper
+    on the CPU.
     ``contacts="floor_only"`` keeps only robot-floor contact pairs (drops self
     collisions) -- a cheaper-physics option for benchmarks, not the default.
     ``impl`` is MJX's backend ("jax"; "warp" needs the ``warp-lang`` package and an NVIDIA GPU).
