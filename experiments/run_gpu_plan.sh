@@ -70,7 +70,7 @@ for step in $(for s in "$@"; do expand "$s"; done); do
       --steps 20 --isolate 95 --variants optimised naive cells+ls50 cells+it4 --skip-dataset ;;
     antmaze_medium_full) wheels; run $step 540 python experiments/bench_antmaze.py --mazes medium --batches 4096 \
       --variants optimised naive --dataset-preset full ;;
-    sac_hopper) wheels; run $step 560 python experiments/bench_sac.py --tasks hopper ;;
+    sac_hopper) wheels; run $step 560 python experiments/bench_sac.py --tasks hopper --measure-steps 500 ;;
     datasets) wheels; run $step 560 python experiments/bench_datasets.py ;;
     sharding) run $step 300 python experiments/bench_sharding.py ;;
     *) echo "unknown step $step" >&2; exit 2 ;;
