@@ -50,7 +50,8 @@ def physics_state(state) -> jax.Array:
 
 
 def measure(env_name: str, ls_iterations, lanes: int, steps: int, reps: int = 2):
-    """(env-steps/s, rollout states [steps, lanes, ...] before each step, final qpos/qvel path)."""
+    """(env, env-steps/s, compile seconds, the states before each step [steps, lanes, ...], the
+    (qpos, qvel) after each step [steps, lanes, nq + nv], the actions)."""
     env = make(env_name, ls_iterations)
     actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, lanes, env.action_size), minval=-1.0, maxval=1.0)
     start = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), lanes))
