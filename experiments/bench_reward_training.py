@@ -10,7 +10,10 @@ an H100). `--dtypes float32,bfloat16` also times bfloat16 compute (float32 param
 baseline is measured with the first dtype only. `--quick`: tiny models on CPU. Dropout masks are
 drawn with threefry (JAX's default, PT's); `--dropout_prng rbg` times XLA's RngBitGenerator
 (`RewardTrainConfig.dropout_prng`: other masks, same determinism). `--set attn_dropout=0,...`
-overrides model-config fields for diagnostic rows.
+overrides model-config fields for diagnostic rows. `--floor` also times the PrefMMT step's matmuls
+alone (the same shapes, forward and backward, with no softmax, layer norm, dropout, GELU or AdamW):
+the fastest a step of this model could run on the card with XLA's matmuls, and the real step's
+ratio to it.
 
     python experiments/bench_reward_training.py            # GPU, published sizes
     python experiments/bench_reward_training.py --quick    # CPU smoke run
@@ -109,6 +112,62 @@ def bench_one(name: str, n_pairs: int, dtype: str, with_baseline: bool, args) ->
     return row
 
 
+def matmul_floor(name: str, n_pairs: int, dtype: str, args) -> dict:
+    """Time the matmuls of one PrefMMT training step by themselves: a lower bound on the step.
+
+    The skeleton keeps every matmul of the model with its shape (embeddings, per-stream Q/K/V/O and
+    MLP of each intra layer, the cross-attention layers reading keys/values from the other stream,
+    attention scores and mixing, the reward head) and the residual adds that chain them, and drops
+    every other op. `jax.grad` then adds the two backward matmuls of each forward one.
+    """
+    cfg = get_config(name, "tiny" if args.quick else "paper")
+    d, heads, hidden = cfg.embed_dim, cfg.n_head, cfg.embed_dim * cfg.mlp_ratio
+    n_layers = cfg.n_intra_layer + cfg.n_inter_layer
+    segs, steps = 2 * n_pairs, args.query_len
+    compute = jnp.dtype(dtype)
+    key_obs, key_act, key_weights = jax.random.split(jax.random.PRNGKey(0), 3)
+    obs = jax.random.normal(key_obs, (segs, steps, args.obs_dim), compute)
+    act = jax.random.normal(key_act, (segs, steps, args.act_dim), compute)
+    shapes = {"obs_embed": (args.obs_dim, d), "act_embed": (args.act_dim, d), "head_1": (d, cfg.head_hidden),
+              "head_2": (cfg.head_hidden, 1)}
+    for layer in range(n_layers):
+        shapes.update({f"{layer}_qkv": (2, d, 3 * d), f"{layer}_out": (2, d, d), f"{layer}_mlp_in": (2, d, hidden),
+                       f"{layer}_mlp_out": (2, hidden, d)})
+    weight_keys = jax.random.split(key_weights, len(shapes))
+    weights = {k: 0.02 * jax.random.normal(wk, shape, compute) for wk, (k, shape) in zip(weight_keys, shapes.items())}
+
+    def skeleton(weights):
+        x = jnp.stack([obs @ weights["obs_embed"], act @ weights["act_embed"]])  # [2, segs, T, d]
+        for layer in range(n_layers):
+            qkv = jnp.einsum("nstd,nde->nste", x, weights[f"{layer}_qkv"]).reshape(2, segs, steps, 3, heads, -1)
+            q, k, v = qkv[:, :, :, 0], qkv[:, :, :, 1], qkv[:, :, :, 2]
+            if layer >= cfg.n_intra_layer:  # cross-modal: keys and values from the other stream
+                k, v = k[::-1], v[::-1]
+            scores = jnp.einsum("nsqhc,nskhc->nshqk", q, k)
+            mixed = jnp.einsum("nshqk,nskhc->nsqhc", scores, v).reshape(2, segs, steps, d)
+            x = x + jnp.einsum("nstd,nde->nste", mixed, weights[f"{layer}_out"])
+            inner = jnp.einsum("nstd,ndh->nsth", x, weights[f"{layer}_mlp_in"])
+            x = x + jnp.einsum("nsth,nhd->nstd", inner, weights[f"{layer}_mlp_out"])
+        rewards = (x.mean(0) @ weights["head_1"]) @ weights["head_2"]
+        return rewards.astype(jnp.float32).sum()
+
+    grad = jax.jit(jax.grad(skeleton))
+    start = time.perf_counter()
+    _block(grad(weights))
+    compile_s = time.perf_counter() - start
+    repeats = max(10, args.steps)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        out = grad(weights)
+    _block(out)
+    seconds = (time.perf_counter() - start) / repeats
+    tokens = 2 * segs * steps
+    per_token = (2 * d * 3 * d + 2 * d * d + 2 * 2 * d * hidden) * n_layers + 4 * steps * d * n_layers
+    flops = 3 * (tokens * per_token + segs * steps * 2 * (args.obs_dim * d + args.act_dim * d + d * cfg.head_hidden))
+    return {"model": name, "pairs": n_pairs, "dtype": dtype, "floor_ms_per_step": 1e3 * seconds,
+            "floor_compile_s": compile_s, "step_tflop": flops / 1e12, "floor_tflop_per_s": flops / seconds / 1e12}
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="tiny models, T=10, few steps (CPU smoke run)")
@@ -127,6 +186,8 @@ def main(argv=None) -> dict:
                         help="RewardTrainConfig.dropout_prng: generator of the dropout masks")
     parser.add_argument("--set", default="", metavar="FIELD=VALUE,...",
                         help="model-config overrides for a diagnostic row, e.g. attn_dropout=0,resid_dropout=0")
+    parser.add_argument("--floor", action="store_true",
+                        help="also time PrefMMT's matmuls alone (a lower bound on its step) and print the ratio")
     args = parser.parse_args(argv)
     args.overrides = {k: float(v) for k, v in (item.split("=", 1) for item in args.set.split(",") if item)}
     if args.quick:
@@ -153,9 +214,19 @@ def main(argv=None) -> dict:
                     line += (f" | per-step loop {row['baseline_ms_per_step']:8.2f} ms/step (compile "
                              f"{row['step_compile_s']:.1f}s) | ratio {row['ratio_fused_over_baseline']:.2f}x")
                 print(line, flush=True)
+    floors = []
+    if args.floor:
+        for row in [r for r in rows if r["model"] == "PrefMMT"]:
+            floor = matmul_floor("PrefMMT", row["pairs"], row["dtype"], args)
+            floor["ratio_step_over_floor"] = row["fused_ms_per_step"] / floor["floor_ms_per_step"]
+            floors.append(floor)
+            print(f"PrefMMT  {row['dtype']:8s} pairs {row['pairs']:4d}: matmuls alone {floor['floor_ms_per_step']:.2f} "
+                  f"ms/step ({floor['step_tflop']:.3f} TFLOP, {floor['floor_tflop_per_s']:.0f} TFLOP/s) | the real "
+                  f"step is {floor['ratio_step_over_floor']:.2f}x that | 10k steps at the floor: "
+                  f"{10 * floor['floor_ms_per_step']:.1f} s", flush=True)
     result = {"bench": "reward_training", "device": f"{device.platform}:{device.device_kind}",
               "jax": jax.__version__, "prng": prng, "dropout_prng": args.dropout_prng, "overrides": args.overrides,
-              "quick": args.quick, "dtypes": dtypes, "rows": rows}
+              "quick": args.quick, "dtypes": dtypes, "rows": rows, "floors": floors}
     fewest = min(int(p) for p in args.pairs.split(","))
     target = [r for r in rows if r["model"] == "PrefMMT" and r["pairs"] == fewest]
     if target:
