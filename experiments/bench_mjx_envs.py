@@ -17,7 +17,8 @@ switches RK4 -> Euler (4x fewer force evaluations, but CHANGES the physics: not 
 Usage (GPU): ``python experiments/bench_mjx_envs.py`` (lean plan, both envs, ~10 compiles);
 ``--plan full`` sweeps every preset at every batch size; ``--quick`` is a tiny CPU smoke run;
 ``--metaworld`` measures SyncVectorEnv vs AsyncVectorEnv for the CPU MetaWorld batch.
-``--impl warp`` uses MJX's Warp backend (needs the ``warp-lang`` package, absent on the GPU image).
+``--impl jax warp`` adds scan rows on MJX's Warp backend (needs the ``warp-lang`` package, absent on
+the GPU image); the naive baseline always runs on the JAX backend.
 Prints one JSON line at the end.
 """
 from __future__ import annotations
@@ -45,7 +46,8 @@ def build(env_name, preset, impl, batch):
     from prefmmt_jax.envs import AutoReset, EpisodeLimit, MjxSolverConfig, VmapWrapper
     from prefmmt_jax.envs.locomotion import make_locomotion
 
-    base = make_locomotion(env_name, solver=MjxSolverConfig(impl=impl, **PRESETS[preset]))
+    lanes = dict(warp_lanes=batch) if impl == "warp" else {}
+    base = make_locomotion(env_name, solver=MjxSolverConfig(impl=impl, **PRESETS[preset], **lanes))
     return base, VmapWrapper(AutoReset(EpisodeLimit(base)), batch_size=batch)
 
 
@@ -101,6 +103,14 @@ def measure(env_name, preset, batch, mode, steps, reps, impl):
 
 
 def plan(args):
+    """(env, preset, batch, mode, impl) rows: the naive baseline on the JAX backend, scan rows on each
+    of ``--impl``."""
+    return [(env_name, preset, batch, mode, "jax" if mode == "naive" else impl)
+            for env_name, preset, batch, mode in _rows(args)
+            for impl in (["jax"] if mode == "naive" else args.impl)]
+
+
+def _rows(args):
     if args.quick:
         return [("hopper", "xml", args.batch_sizes[0], "naive"),
                 ("hopper", "it4_floor", args.batch_sizes[0], "scan")]
@@ -155,7 +165,8 @@ def main(argv=None):
     p.add_argument("--plan", choices=["lean", "full"], default="lean")
     p.add_argument("--steps", type=int, default=100, help="control steps per timed call")
     p.add_argument("--reps", type=int, default=3)
-    p.add_argument("--impl", choices=["jax", "warp"], default="jax")
+    p.add_argument("--impl", nargs="+", choices=["jax", "warp"], default=["jax"],
+                   help="MJX backends of the scan rows")
     p.add_argument("--max-seconds", type=float, default=540.0,
                    help="stop starting new measurements after this (the JSON line still prints)")
     p.add_argument("--compile-cache", default=None, help="jax persistent compilation cache folder")
@@ -169,7 +180,7 @@ def main(argv=None):
 
     if args.compile_cache:
         jax.config.update("jax_compilation_cache_dir", args.compile_cache)
-    if args.impl == "warp":
+    if "warp" in args.impl:
         import importlib.util
         if importlib.util.find_spec("warp") is None:
             print(json.dumps({"error": "--impl warp needs the warp-lang package (not installed)"}))
@@ -183,12 +194,12 @@ def main(argv=None):
         runs = tqdm(plan(args), desc="bench", file=sys.stderr)
     except ImportError:
         runs = plan(args)
-    for env_name, preset, batch, mode in runs:
+    for env_name, preset, batch, mode, impl in runs:
         if time.perf_counter() - start > args.max_seconds:
-            skipped.append([env_name, preset, batch, mode])
+            skipped.append([env_name, preset, batch, mode, impl])
             continue
         steps = min(args.steps, 20) if mode == "naive" else args.steps
-        row = measure(env_name, preset, batch, mode, steps, args.reps, args.impl)
+        row = measure(env_name, preset, batch, mode, steps, args.reps, impl)
         results.append(row)
         print(json.dumps(row), flush=True)
 
@@ -197,7 +208,7 @@ def main(argv=None):
     for r in results:
         base = naive.get((r["env"], r["batch"]), naive_by_env.get(r["env"]))
         r["ratio_vs_naive"] = r["env_steps_per_s"] / base if base else None
-        print(f"{r['env']:9s} {r['preset']:16s} {r['mode']:5s} B={r['batch']:6d} "
+        print(f"{r['env']:9s} {r['preset']:16s} {r['mode']:5s} {r['impl']:4s} B={r['batch']:6d} "
               f"{r['env_steps_per_s']:12.0f} env-steps/s  compile {r['compile_s']:6.1f}s  "
               f"x{r['ratio_vs_naive']:.2f} vs naive", flush=True)
     best = {}
@@ -206,7 +217,7 @@ def main(argv=None):
             best[r["env"]] = r
     summary = {"bench": "mjx_envs", "device": device, "impl": args.impl, "quick": args.quick,
                "results": results, "skipped": skipped,
-               "best": {k: {"preset": v["preset"], "batch": v["batch"], "env_steps_per_s": v["env_steps_per_s"],
+               "best": {k: {"preset": v["preset"], "impl": v["impl"], "batch": v["batch"], "env_steps_per_s": v["env_steps_per_s"],
                             "ratio_vs_naive": v["ratio_vs_naive"]} for k, v in best.items()},
                "hopper_goal_1M_met": bool(best.get("hopper", {}).get("env_steps_per_s", 0) >= 1e6)}
     if args.metaworld:

@@ -8,7 +8,7 @@
 # antmaze_probe (medium rows at 1024 envs + the 1M-transition collection), antmaze_goal_reacher
 # (the full preset's low-level SAC), antmaze_solver (solver / integrator levers), rt_prefmmt,
 # rt_prefmmt_rbg, rt_floor (PrefMMT's matmuls alone: the step's floor), rt_pt (group: reward),
-# iql (tree vs flat Adam, bf16, vmapped), mjx_hopper, mjx_walker2d (group: mjx), antmaze_large, antmaze_medium_full (group: antmaze, 4096 envs),
+# iql (tree vs flat Adam, bf16, vmapped), mjx_hopper, mjx_hopper_warp (MJX's Warp backend), mjx_walker2d (group: mjx), antmaze_large, antmaze_medium_full (group: antmaze, 4096 envs),
 # sac_hopper (SAC to expert), datasets (full preset build), sharding (several GPUs). MJX steps install
 # the wheels in .whl/ (mujoco, mujoco-mjx, ...). Limits come from measured times (BENCHMARKS.md):
 # sac_hopper, datasets and antmaze_goal_reacher each need a call of their own.
@@ -32,7 +32,21 @@ wheels() {
   [ -d /tmp/site ] && export PYTHONPATH="/tmp/site:$PYTHONPATH"
   return 0
 }
+# warp-lang (149 MB) does not fit one call's 64 MiB: its library travels xz-compressed in two parts,
+# .warp_a (with the first call, kept in /tmp) and .warp_b (with the warp step), both git-ignored.
+stash_warp() {
+  if [ -d .warp_a ]; then mkdir -p /tmp/warp_parts && cp .warp_a/* /tmp/warp_parts/; fi
+}
+warp_install() {
+  [ -f /tmp/site/warp/bin/warp.so ] && return 0
+  if [ -d .warp_b ]; then mkdir -p /tmp/warp_parts && cp .warp_b/* /tmp/warp_parts/; fi
+  ( cd /tmp/warp_parts && cat warp.so.xz.part* > warp.so.xz \
+    && echo "$(cat warp.so.xz.sha256)  warp.so.xz" | sha256sum -c \
+    && tar -xJf warp_py.tar.xz -C /tmp/site && xz -dc warp.so.xz > /tmp/site/warp/bin/warp.so ) \
+    || { log "warp-lang: parts missing or corrupt"; return 1; }
+}
 
+stash_warp
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>&1 | tee -a "$LOGS/plan.log"
 RT=experiments/bench_reward_training.py
 expand() {  # groups -> single runs
@@ -56,6 +70,8 @@ for step in $(for s in "$@"; do expand "$s"; done); do
       run iql_tree 35 python experiments/bench_iql.py --dtypes bfloat16 --unrolls 4 --runs none --skip_cpl ;;
     mjx_hopper) wheels; run $step 200 python experiments/bench_mjx_envs.py --envs hopper --batch-sizes 131072 \
       --presets default it4_floor --plan full --max-seconds 190 ;;
+    mjx_hopper_warp) wheels; warp_install && run $step 330 python experiments/bench_mjx_envs.py --envs hopper \
+      --batch-sizes 65536 --presets it4_floor default --plan full --impl warp jax --max-seconds 300 ;;
     mjx_walker2d) wheels; run $step 200 python experiments/bench_mjx_envs.py --envs walker2d --batch-sizes 65536 \
       --presets default --plan full --max-seconds 190 ;;
     line_search) wheels; run $step 330 python experiments/bench_line_search.py --envs ant_floor antmaze \

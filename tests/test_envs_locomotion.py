@@ -201,6 +201,10 @@ def test_solver_settings_reach_the_model():
     assert default.opt.ls_iterations == 8   # ours; None keeps the XML's 50
     assert make_locomotion("hopper", solver=MjxSolverConfig(ls_iterations=None)).mj_model.opt.ls_iterations == 50
     assert abs(make_locomotion("walker2d").dt - 0.008) < 1e-12
+    for lanes in (0, 2.5):
+        with pytest.raises(PrefMMTInputError, match="warp_lanes") as err:
+            make_locomotion("hopper", solver=MjxSolverConfig(impl="warp", warp_lanes=lanes))
+        assert err.value.field == "warp_lanes"
 
 
 def test_short_line_search_keeps_the_trajectories():

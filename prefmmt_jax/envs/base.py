@@ -141,7 +141,10 @@ class MjxSolverConfig:
     on the CPU.
     ``contacts="floor_only"`` keeps only robot-floor contact pairs (drops self
     collisions) -- a cheaper-physics option for benchmarks, not the default.
-    ``impl`` is MJX's backend ("jax"; "warp" needs the ``warp-lang`` package and an NVIDIA GPU).
+    ``impl`` is MJX's backend ("jax"; "warp" needs the ``warp-lang`` package). The Warp backend
+    keeps one contact buffer shared by every lane, so ``warp_lanes`` must be at least the vmapped
+    batch: the buffer then holds ``warp_lanes`` x the contacts one lane can have in the JAX backend
+    (a smaller buffer would silently drop contacts and change the physics).
     """
 
     solver: Optional[str] = None            # "newton" | "cg"
@@ -151,6 +154,7 @@ class MjxSolverConfig:
     disableflags: Tuple[str, ...] = ()      # e.g. ("warmstart", "eulerdamp")
     contacts: str = "all"                   # "all" | "floor_only"
     impl: str = "jax"
+    warp_lanes: int = 1                     # Warp only: lanes the shared contact buffer is sized for
 
     def apply(self, model: mujoco.MjModel, floor_geom: Optional[str] = "floor") -> mujoco.MjModel:
         """Write these settings into a CPU ``MjModel`` (in place) and return it."""
@@ -193,6 +197,9 @@ class MjxSolverConfig:
         if self.impl not in ("jax", "warp"):
             raise PrefMMTInputError(f"unknown MJX impl {self.impl!r}", field="impl",
                                     expected="'jax' or 'warp'")
+        if not (isinstance(self.warp_lanes, int) and self.warp_lanes >= 1):
+            raise PrefMMTInputError(f"warp_lanes must be a positive int, got {self.warp_lanes!r}",
+                                    field="warp_lanes", expected="the vmapped batch size (>= 1)")
         return model
 
 
@@ -212,6 +219,11 @@ class MjxEnv(Env):
         self.solver = solver
         self.n_frames = int(n_frames)
         self.sys = mjx.put_model(self.mj_model, impl=solver.impl)
+        if solver.impl == "warp":
+            # every contact slot the JAX backend has for one lane, times the lanes
+            jax_data = mjx.make_data(mjx.put_model(self.mj_model))
+            per_lane = getattr(jax_data, "_impl", jax_data).contact.dist.shape[0]
+            self._warp_naconmax = max(1, per_lane) * solver.warp_lanes
         # Cast once: MJX computes in float32 unless jax_enable_x64 is on.
         self._init_qpos = jnp.asarray(self.mj_model.qpos0, dtype=jnp.float32)
 
@@ -238,7 +250,10 @@ class MjxEnv(Env):
 
     def pipeline_init(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
         """Physics state at (qpos, qvel), with derived quantities computed by ``mjx.forward``."""
-        data = mjx.make_data(self.sys, impl=self.solver.impl)
+        if self.solver.impl == "warp":  # sized from the host model, with the shared contact buffer
+            data = mjx.make_data(self.mj_model, impl="warp", naconmax=self._warp_naconmax)
+        else:
+            data = mjx.make_data(self.sys)
         data = data.replace(qpos=qpos, qvel=qvel, ctrl=jnp.zeros(self.sys.nu, dtype=qpos.dtype))
         return mjx.forward(self.sys, data)
 

@@ -67,16 +67,31 @@ class AutoReset(Wrapper):
         nxt = self.env.step(state.replace(info=inner_info), action)
         finished = jnp.logical_or(nxt.done > 0, nxt.truncated > 0)
 
-        def fresh(_):
+        if _is_warp(nxt.pipeline_state):
+            # MJX's Warp backend batches its physics with custom_vmap, which cannot run inside a
+            # cond branch under vmap; it selects lanes with Data.where (its contact buffers are shared
+            # by all lanes). Under vmap the cond computes both branches anyway, so the cost is the same.
             new = self.env.reset(nxt.info["rng"])
-            return new.pipeline_state, new.obs, new.info
+            pipeline_state = nxt.pipeline_state.where(finished, new.pipeline_state)
+            obs, info = jax.tree.map(lambda fresh, kept: jnp.where(finished, fresh, kept),
+                                     (new.obs, new.info), (nxt.obs, nxt.info))
+        else:
+            def fresh(_):
+                new = self.env.reset(nxt.info["rng"])
+                return new.pipeline_state, new.obs, new.info
 
-        def keep(_):
-            return nxt.pipeline_state, nxt.obs, nxt.info
+            def keep(_):
+                return nxt.pipeline_state, nxt.obs, nxt.info
 
-        pipeline_state, obs, info = jax.lax.cond(finished, fresh, keep, None)
+            pipeline_state, obs, info = jax.lax.cond(finished, fresh, keep, None)
         return nxt.replace(pipeline_state=pipeline_state, obs=obs,
                            info={**info, "final_obs": nxt.obs})
+
+
+def _is_warp(pipeline_state) -> bool:
+    """True for MJX physics state of the Warp backend (``mjx.Data.impl``)."""
+    impl = getattr(pipeline_state, "impl", None)
+    return getattr(impl, "value", impl) == "warp"
 
 
 class VmapWrapper(Wrapper):
