@@ -217,8 +217,9 @@ def main(argv=None):
             best[r["env"]] = r
     summary = {"bench": "mjx_envs", "device": device, "impl": args.impl, "quick": args.quick,
                "results": results, "skipped": skipped,
-               "best": {k: {"preset": v["preset"], "impl": v["impl"], "batch": v["batch"], "env_steps_per_s": v["env_steps_per_s"],
-                            "ratio_vs_naive": v["ratio_vs_naive"]} for k, v in best.items()},
+               "best": {k: {"preset": v["preset"], "impl": v["impl"], "batch": v["batch"],
+                            "env_steps_per_s": v["env_steps_per_s"], "ratio_vs_naive": v["ratio_vs_naive"]}
+                        for k, v in best.items()},
                "hopper_goal_1M_met": bool(best.get("hopper", {}).get("env_steps_per_s", 0) >= 1e6)}
     if args.metaworld:
         summary["metaworld"] = bench_metaworld([2, 8] if not args.quick else [2], 100 if not args.quick else 10)
