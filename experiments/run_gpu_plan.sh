@@ -10,8 +10,8 @@
 # rt_prefmmt_rbg, rt_floor (PrefMMT's matmuls alone: the step's floor), rt_pt (group: reward),
 # iql (tree vs flat Adam, bf16, vmapped), mjx_hopper, mjx_hopper_warp (MJX's Warp backend), mjx_walker2d
 # (group: mjx), antmaze_large, antmaze_medium_full (group: antmaze, 4096 envs), sac_hopper (SAC to
-# expert), datasets (full preset build), sharding (several GPUs). MJX steps install the wheels in .whl/ (mujoco, mujoco-mjx, ...). Limits come from measured times (BENCHMARKS.md):
-# sac_hopper, datasets and antmaze_goal_reacher each need a call of their own.
+# expert), datasets (full preset build), sharding (several GPUs). MJX steps install the wheels in .whl/
+# (mujoco, mujoco-mjx, ...). Limits come from measured times (BENCHMARKS.md): sac_hopper, datasets and antmaze_goal_reacher each need a call of their own.
 set -o pipefail
 cd "$(dirname "$0")/.."
 LOGS="${OUT:-gpu_logs}"
