@@ -11,7 +11,8 @@
 # iql (tree vs flat Adam, bf16, vmapped), mjx_hopper, mjx_hopper_warp (MJX's Warp backend), mjx_walker2d
 # (group: mjx), antmaze_large, antmaze_medium_full (group: antmaze, 4096 envs), sac_hopper (SAC to
 # expert), datasets (full preset build), sharding (several GPUs). MJX steps install the wheels in .whl/
-# (mujoco, mujoco-mjx, ...). Limits come from measured times (BENCHMARKS.md): sac_hopper, datasets and antmaze_goal_reacher each need a call of their own.
+# (mujoco, mujoco-mjx, ...). Limits come from measured times (BENCHMARKS.md): sac_hopper, datasets
+# and antmaze_goal_reacher each need a call of their own.
 set -o pipefail
 cd "$(dirname "$0")/.."
 LOGS="${OUT:-gpu_logs}"
@@ -63,7 +64,8 @@ for step in $(for s in "$@"; do expand "$s"; done); do
       --baseline_steps 30 ;;
     rt_prefmmt_rbg) run $step 110 python $RT --models PrefMMT --pairs 100 --dtypes bfloat16 --steps 300 \
       --skip_baseline --dropout_prng rbg ;;
-    rt_floor) run $step 120 python $RT --models PrefMMT --pairs 100 --dtypes bfloat16 --steps 200 --skip_baseline --floor ;;
+    rt_floor) run $step 120 python $RT --models PrefMMT --pairs 100 --dtypes bfloat16 --steps 200 \
+      --skip_baseline --floor ;;
     rt_pt) run $step 100 python $RT --models PT --pairs 256,100 --dtypes bfloat16 --steps 300 --baseline_steps 50 ;;
     iql)
       run iql_flat 95 python experiments/bench_iql.py --dtypes bfloat16 --unrolls 4 --runs 256 --skip_cpl --flat_adam

@@ -144,7 +144,9 @@ class MjxSolverConfig:
     ``impl`` is MJX's backend ("jax"; "warp" needs the ``warp-lang`` package). The Warp backend
     keeps one contact buffer shared by every lane, so ``warp_lanes`` must be at least the vmapped
     batch: the buffer then holds ``warp_lanes`` x the contacts one lane can have in the JAX backend
-    (a smaller buffer would silently drop contacts and change the physics).
+    (a smaller buffer would silently drop contacts and change the physics). Warp's line search
+    stops early in each lane, so pass ``ls_iterations=None`` there: the XML's 50 cost nothing, and
+    at 8 MJWarp reports lanes that reached the limit.
     """
 
     solver: Optional[str] = None            # "newton" | "cg"
