@@ -3,6 +3,10 @@ wall-clock to an "expert-ish" eval return per task.
 
     python experiments/bench_sac.py            # GPU: hopper + walker2d, full-preset SAC config
     python experiments/bench_sac.py --quick    # CPU smoke run (tiny nets, few steps)
+    python experiments/bench_sac.py --tasks hopper --impl warp   # on MJX's Warp backend (warp-lang)
+
+With ``--impl warp`` every rollout (collection, evaluation) steps the Warp backend, with the XML's
+line search (Warp stops it early) and a contact buffer for the widest batch the run uses.
 
 Prints one JSON line at the end: per task {fused_env_steps_per_s, baseline_env_steps_per_s,
 speedup, updates_per_s, seconds_to_target, best_eval_return, ...}.
@@ -22,6 +26,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 import jax
 import numpy as np
 
+from prefmmt_jax.envs import MjxSolverConfig
+from prefmmt_jax.envs.locomotion import make_locomotion
 from prefmmt_jax.generate.locomotion import make_task_env
 from prefmmt_jax.generate.presets import get_preset
 from prefmmt_jax.rl import sac
@@ -93,19 +99,25 @@ def main(argv=None):
     p.add_argument("--tasks", nargs="+", default=["hopper", "walker2d"])
     p.add_argument("--measure-steps", type=int, default=None, help="env steps timed for the throughput ratio")
     p.add_argument("--max-chunks", type=int, default=None, help="chunks for the time-to-target run")
+    p.add_argument("--impl", choices=["jax", "warp"], default="jax", help="MJX backend of every rollout")
     args = p.parse_args(argv)
     preset = get_preset("test" if args.quick else "full").locomotion
     tasks = args.tasks[:1] if args.quick else args.tasks
     measure = args.measure_steps or (100 if args.quick else 2000)
     max_chunks = args.max_chunks or (2 if args.quick else preset.n_chunks)
     results = {"backend": jax.default_backend(), "device": str(jax.devices()[0]), "quick": args.quick,
-               "sac_config": preset.sac.to_dict(), "tasks": {}}
+               "impl": args.impl, "sac_config": preset.sac.to_dict(), "tasks": {}}
     for task in tasks:
-        env = make_task_env(task, preset.episode_length)
+        if args.impl == "warp":
+            lanes = max(preset.sac.n_envs, preset.eval_episodes, preset.rollout_envs)
+            env = make_locomotion(task, episode_length=preset.episode_length,
+                                  solver=MjxSolverConfig(impl="warp", warp_lanes=lanes, ls_iterations=None))
+        else:
+            env = make_task_env(task, preset.episode_length)
         cfg = dataclasses.replace(preset.sac, episode_length=preset.episode_length)
         key = jax.random.PRNGKey(0)
         fused, base, ups, compile_s = throughput(env, cfg, preset.sac_hparams, measure, key)
-        print(f"{task}: fused {fused:.0f} env-steps/s ({ups:.0f} updates/s) vs per-step {base:.0f} "
+        print(f"{task} ({args.impl}): fused {fused:.0f} env-steps/s ({ups:.0f} updates/s) vs per-step {base:.0f} "
               f"env-steps/s -> x{fused / base:.2f}; first chunk (compile) {compile_s:.1f}s", flush=True)
         entry = {"fused_env_steps_per_s": round(fused, 1), "baseline_env_steps_per_s": round(base, 1),
                  "speedup": round(fused / base, 3), "updates_per_s": round(ups, 1),

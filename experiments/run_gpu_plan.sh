@@ -9,10 +9,11 @@
 # (the full preset's low-level SAC), antmaze_solver (solver / integrator levers), rt_prefmmt,
 # rt_prefmmt_rbg, rt_floor (PrefMMT's matmuls alone: the step's floor), rt_pt (group: reward),
 # iql (tree vs flat Adam, bf16, vmapped), mjx_hopper, mjx_hopper_warp (MJX's Warp backend), mjx_walker2d
-# (group: mjx), antmaze_large, antmaze_medium_full (group: antmaze, 4096 envs), sac_hopper (SAC to
-# expert), datasets (full preset build), sharding (several GPUs). MJX steps install the wheels in .whl/
-# (mujoco, mujoco-mjx, ...). Limits come from measured times (BENCHMARKS.md): sac_hopper, datasets
-# and antmaze_goal_reacher each need a call of their own.
+# (group: mjx), mjx_walker2d_warp, antmaze_large, antmaze_medium_full (group: antmaze, 4096 envs),
+# sac_hopper (SAC to expert), sac_hopper_warp (the same on Warp), datasets (full preset build),
+# sharding (several GPUs). MJX steps install the wheels in .whl/ (mujoco, mujoco-mjx, ...). Limits
+# come from measured times (BENCHMARKS.md): sac_hopper, datasets and antmaze_goal_reacher each need a
+# call of their own.
 set -o pipefail
 cd "$(dirname "$0")/.."
 LOGS="${OUT:-gpu_logs}"
@@ -34,7 +35,8 @@ wheels() {
   return 0
 }
 # warp-lang (149 MB) does not fit one call's 64 MiB: its library travels xz-compressed in two parts,
-# .warp_a (with the first call, kept in /tmp) and .warp_b (with the warp step), both git-ignored.
+# .warp_a (with the first call, kept in /tmp) and .warp_b (with the first *_warp step), both
+# git-ignored (experiments/pack_warp.sh makes them).
 stash_warp() {
   if [ -d .warp_a ]; then mkdir -p /tmp/warp_parts && cp .warp_a/* /tmp/warp_parts/; fi
 }
@@ -74,6 +76,8 @@ for step in $(for s in "$@"; do expand "$s"; done); do
       --presets default it4_floor --plan full --max-seconds 190 ;;
     mjx_hopper_warp) wheels; warp_install && run $step 330 python experiments/bench_mjx_envs.py --envs hopper \
       --batch-sizes 65536 --presets it4_floor default --plan full --impl warp jax --max-seconds 300 ;;
+    mjx_walker2d_warp) wheels; warp_install && run $step 200 python experiments/bench_mjx_envs.py --envs walker2d \
+      --batch-sizes 65536 --presets xml --plan full --impl warp --max-seconds 190 ;;
     mjx_walker2d) wheels; run $step 200 python experiments/bench_mjx_envs.py --envs walker2d --batch-sizes 65536 \
       --presets default --plan full --max-seconds 190 ;;
     line_search) wheels; run $step 330 python experiments/bench_line_search.py --envs ant_floor antmaze \
@@ -90,6 +94,8 @@ for step in $(for s in "$@"; do expand "$s"; done); do
     antmaze_medium_full) wheels; run $step 540 python experiments/bench_antmaze.py --mazes medium --batches 4096 \
       --variants optimised naive --dataset-preset full ;;
     sac_hopper) wheels; run $step 560 python experiments/bench_sac.py --tasks hopper --measure-steps 500 ;;
+    sac_hopper_warp) wheels; warp_install && run $step 560 python experiments/bench_sac.py --tasks hopper \
+      --measure-steps 500 --impl warp ;;
     datasets) wheels; run $step 560 python experiments/bench_datasets.py ;;
     sharding) run $step 300 python experiments/bench_sharding.py ;;
     *) echo "unknown step $step" >&2; exit 2 ;;
