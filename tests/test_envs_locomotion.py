@@ -11,7 +11,7 @@ gym = pytest.importorskip("gymnasium")
 import jax.numpy as jnp  # noqa: E402
 
 from prefmmt_jax.envs import AutoReset, EpisodeLimit, VmapWrapper, make_env  # noqa: E402
-from prefmmt_jax.envs.base import MjxSolverConfig  # noqa: E402
+from prefmmt_jax.envs.base import MjxSolverConfig, contact_slots_per_lane  # noqa: E402
 from prefmmt_jax.envs.locomotion import gymnasium_asset, make_locomotion  # noqa: E402
 from prefmmt_jax.errors import PrefMMTInputError  # noqa: E402
 
@@ -205,6 +205,26 @@ def test_solver_settings_reach_the_model():
         with pytest.raises(PrefMMTInputError, match="warp_lanes") as err:
             make_locomotion("hopper", solver=MjxSolverConfig(impl="warp", warp_lanes=lanes))
         assert err.value.field == "warp_lanes"
+
+
+def test_warp_contact_buffer_holds_every_pose():
+    """The Warp backend shares one contact buffer among lanes, sized per lane by
+    `contact_slots_per_lane`. No pose may need more: MuJoCo's C collision of 500 random poses
+    (pressed into the floor, any pitch, joints anywhere in range) stays within it."""
+    import mujoco
+
+    for name in ("hopper", "walker2d"):
+        m = make_locomotion(name).mj_model
+        data, rng, most = mujoco.MjData(m), np.random.default_rng(0), 0
+        for _ in range(500):
+            qpos = m.qpos0.copy()
+            qpos[1], qpos[2] = rng.uniform(-0.6, 1.0), rng.uniform(-np.pi, np.pi)   # root height, pitch
+            for joint in range(3, m.njnt):
+                qpos[m.jnt_qposadr[joint]] = rng.uniform(*m.jnt_range[joint])
+            data.qpos[:] = qpos
+            mujoco.mj_forward(m, data)
+            most = max(most, data.ncon)
+        assert 0 < most <= contact_slots_per_lane(m), (name, most)
 
 
 def test_short_line_search_keeps_the_trajectories():

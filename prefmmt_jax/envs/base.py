@@ -222,10 +222,7 @@ class MjxEnv(Env):
         self.n_frames = int(n_frames)
         self.sys = mjx.put_model(self.mj_model, impl=solver.impl)
         if solver.impl == "warp":
-            # every contact slot the JAX backend has for one lane, times the lanes
-            jax_data = mjx.make_data(mjx.put_model(self.mj_model))
-            per_lane = getattr(jax_data, "_impl", jax_data).contact.dist.shape[0]
-            self._warp_naconmax = max(1, per_lane) * solver.warp_lanes
+            self._warp_naconmax = contact_slots_per_lane(self.mj_model) * solver.warp_lanes
         # Cast once: MJX computes in float32 unless jax_enable_x64 is on.
         self._init_qpos = jnp.asarray(self.mj_model.qpos0, dtype=jnp.float32)
 
@@ -273,6 +270,13 @@ class MjxEnv(Env):
         return {**info, "steps": info["steps"] + 1}
 
 
+def contact_slots_per_lane(mj_model: mujoco.MjModel) -> int:
+    """Contact slots the JAX backend allocates for one lane: one per contact its collision pairs can
+    make, so no pose of that lane has more. Sizes the Warp backend's shared contact buffer."""
+    data = mjx.make_data(mjx.put_model(mj_model))
+    return max(1, getattr(data, "_impl", data).contact.dist.shape[0])
+
+
 def as_float(x) -> jax.Array:
     return jnp.asarray(x, dtype=jnp.float32)
 
@@ -289,5 +293,5 @@ def unbatched_keys(key: jax.Array, n: int) -> jax.Array:
     return jax.random.split(key, n)
 
 
-__all__ = ["EnvState", "Env", "Wrapper", "MjxEnv", "MjxSolverConfig", "as_float", "load_mj_model",
-           "unbatched_keys"]
+__all__ = ["EnvState", "Env", "Wrapper", "MjxEnv", "MjxSolverConfig", "as_float", "contact_slots_per_lane",
+           "load_mj_model", "unbatched_keys"]
