@@ -27,7 +27,6 @@ import jax
 import numpy as np
 
 from prefmmt_jax.envs import MjxSolverConfig
-from prefmmt_jax.envs.locomotion import make_locomotion
 from prefmmt_jax.generate.locomotion import make_task_env
 from prefmmt_jax.generate.presets import get_preset
 from prefmmt_jax.rl import sac
@@ -108,17 +107,16 @@ def main(argv=None):
     results = {"backend": jax.default_backend(), "device": str(jax.devices()[0]), "quick": args.quick,
                "impl": args.impl, "sac_config": preset.sac.to_dict(), "tasks": {}}
     for task in tasks:
+        solver = None
         if args.impl == "warp":
             lanes = max(preset.sac.n_envs, preset.eval_episodes, preset.rollout_envs)
-            env = make_locomotion(task, episode_length=preset.episode_length,
-                                  solver=MjxSolverConfig(impl="warp", warp_lanes=lanes, ls_iterations=None))
-        else:
-            env = make_task_env(task, preset.episode_length)
+            solver = MjxSolverConfig(impl="warp", warp_lanes=lanes, ls_iterations=None)
+        env = make_task_env(task, preset.episode_length, solver=solver)
         cfg = dataclasses.replace(preset.sac, episode_length=preset.episode_length)
         key = jax.random.PRNGKey(0)
         fused, base, ups, compile_s = throughput(env, cfg, preset.sac_hparams, measure, key)
-        print(f"{task} ({args.impl}): fused {fused:.0f} env-steps/s ({ups:.0f} updates/s) vs per-step {base:.0f} "
-              f"env-steps/s -> x{fused / base:.2f}; first chunk (compile) {compile_s:.1f}s", flush=True)
+        print(f"{task} ({args.impl}): fused {fused:.0f} env-steps/s ({ups:.0f} updates/s) vs per-step "
+              f"{base:.0f} env-steps/s -> x{fused / base:.2f}; first chunk (compile) {compile_s:.1f}s", flush=True)
         entry = {"fused_env_steps_per_s": round(fused, 1), "baseline_env_steps_per_s": round(base, 1),
                  "speedup": round(fused / base, 3), "updates_per_s": round(ups, 1),
                  "compile_seconds": round(compile_s, 1)}

@@ -51,11 +51,12 @@ def sac_dir(root: str, task: str) -> str:
     return os.path.join(root, "sac", task)
 
 
-def make_task_env(task: str, episode_length: int):
+def make_task_env(task: str, episode_length: int, solver=None):
+    """The task's MJX env; ``solver`` (an ``MjxSolverConfig``) overrides the library's default."""
     if task not in TASKS:
         raise PrefMMTInputError(f"unknown locomotion task {task!r}", field="task", expected=f"one of {TASKS}")
     from prefmmt_jax.envs.locomotion import make_locomotion
-    return make_locomotion(task, episode_length=episode_length)
+    return make_locomotion(task, solver=solver, episode_length=episode_length)
 
 
 def _env(task: str, preset: LocomotionPreset, env_factory: Optional[Callable] = None):
