@@ -99,8 +99,8 @@ class AntMazePreset:
 PRESETS: Dict[str, AntMazePreset] = {
     # 1000 lanes x 1 episode x 1000 steps = D4RL's 1M transitions. Low level: 2M SAC transitions
     # from 512 lanes (16 chunks x 250 steps), 1M updates (UTD 0.5). A GPU env step costs about the
-    # same at 64 lanes as at 1024 (latency-bound), and 64 lanes took 44 s a chunk on an H100
-    # (BENCHMARKS.md), 92 min in all; 512 lanes need 8x fewer sequential steps for the same data.
+    # same at 64 lanes as at 1024 (latency-bound): 64 lanes would take 92 min on an H100, these 512
+    # took 399 s (BENCHMARKS.md, "AntMaze").
     "full": AntMazePreset(
         name="full", controller="sac", n_lanes=1000, episodes_per_lane=1,
         sac=SACConfig(n_envs=512, buffer_rows=4_000, batch_size=256, hidden_dims=(256, 256),

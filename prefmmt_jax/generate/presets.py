@@ -151,8 +151,9 @@ def _jsonable(obj: Any) -> Any:
 def recipe_dict(*parts: Any) -> Dict[str, Any]:
     # The MJX solver defaults shape every simulated piece without appearing in its preset, so a
     # change of them (session 6: line search 8) must rebuild cached data.
-    return {"version": RECIPE_VERSION, "mjx_solver_defaults": _jsonable(MjxSolverConfig()),
-            "parts": [_jsonable(p) for p in parts]}
+    # `warp_lanes` only sizes a Warp-backend buffer (the default backend is JAX), so it stays out.
+    solver = {k: v for k, v in _jsonable(MjxSolverConfig()).items() if k != "warp_lanes"}
+    return {"version": RECIPE_VERSION, "mjx_solver_defaults": solver, "parts": [_jsonable(p) for p in parts]}
 
 
 def recipe_hash(*parts: Any) -> str:
