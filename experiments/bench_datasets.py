@@ -5,6 +5,11 @@
     python experiments/bench_datasets.py --quick          # CPU smoke: `test` preset, hopper + drawer-open
     python experiments/bench_datasets.py --out DIR        # keep the data (default: a temp dir)
 
+A build longer than one device call resumes: run it again with the same ``--out`` (SAC goes on
+from its last checkpoint). Each call is logged in ``<out>/<preset>/bench_calls.json``; the build's
+wall-clock is their sum (each call's compiles included). SAC's curve per task (eval return against
+transitions and training seconds) comes from the build's own checkpoints.
+
 Prints per-piece seconds (from the build manifest) and one JSON line at the end.
 """
 from __future__ import annotations
@@ -12,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import tempfile
 import time
 import sys
@@ -21,6 +27,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 import jax
 import jax.numpy as jnp
 
+from bench_sac import TARGETS   # same directory: the expert-ish returns
+from prefmmt_jax.data.atomic import atomic_write_bytes
 from prefmmt_jax.envs.wrappers import AutoReset, EpisodeLimit, VmapWrapper
 from prefmmt_jax.generate import api
 from prefmmt_jax.generate.locomotion import make_task_env
@@ -65,23 +73,72 @@ def rollout_throughput(task: str, preset, n_steps: int):
     return fused, base
 
 
+def _calls_log(path: str, entry=None):
+    """The build's calls so far (a build longer than one device call spans several)."""
+    calls = json.load(open(path)) if os.path.exists(path) else []
+    if entry is not None:
+        calls.append(entry)
+        atomic_write_bytes(path, json.dumps(calls, indent=1).encode())
+    return calls
+
+
+def sac_curves(root: str):
+    """Per locomotion task: SAC's checkpoints (transitions, eval return, training seconds summed
+    over resumed calls) and the first one at the expert-ish target of bench_sac."""
+    out = {}
+    for task in TARGETS:
+        path = os.path.join(root, "sac", task, "checkpoints.json")
+        if not os.path.exists(path):
+            continue
+        ckpts = json.load(open(path))["checkpoints"]
+        hit = next((c for c in ckpts if c["eval_return"] >= TARGETS[task]), None)
+        out[task] = {"target_return": TARGETS[task],
+                     "seconds_to_target": hit and hit.get("train_seconds"),
+                     "transitions_to_target": hit and hit["transitions"],
+                     "final_eval_return": ckpts[-1]["eval_return"],
+                     "train_seconds": ckpts[-1].get("train_seconds"),
+                     "curve": [(c["transitions"], round(c["eval_return"], 1), c.get("train_seconds"))
+                               for c in ckpts]}
+    return out
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--quick", action="store_true")
-    p.add_argument("--out", default=None)
+    p.add_argument("--out", default=None, help="build here (keep it to resume a killed build)")
     p.add_argument("--tasks", nargs="+", default=None)
+    p.add_argument("--skip-throughput", action="store_true",
+                   help="no rollout ratio (a later call of a resumed build has printed it)")
     args = p.parse_args(argv)
     preset_name = "test" if args.quick else "full"
     preset = get_preset(preset_name)
     tasks = args.tasks or (["hopper-medium-replay", "drawer-open"] if args.quick else list(api.TABLE1_TASKS))
-    fused, base = rollout_throughput("hopper", preset, 100 if args.quick else 1000)
-    print(f"rollout hopper x{preset.locomotion.rollout_envs} lanes: fused {fused:.0f} env-steps/s vs "
-          f"per-step {base:.0f} -> x{fused / base:.2f}", flush=True)
+    ratio = {}
+    if not args.skip_throughput:
+        fused, base = rollout_throughput("hopper", preset, 100 if args.quick else 1000)
+        print(f"rollout hopper x{preset.locomotion.rollout_envs} lanes: fused {fused:.0f} env-steps/s vs "
+              f"per-step {base:.0f} -> x{fused / base:.2f}", flush=True)
+        ratio = {"rollout_fused_env_steps_per_s": round(fused, 1),
+                 "rollout_baseline_env_steps_per_s": round(base, 1), "rollout_speedup": round(fused / base, 3)}
     out = args.out or tempfile.mkdtemp(prefix="prefmmt_bench_datasets_")
-    start = time.perf_counter()
-    api.build(preset_name, tasks, out, progress=True)
-    total = time.perf_counter() - start
-    manifest = Manifest(os.path.join(out, preset_name))
+    root = os.path.join(out, preset_name)
+    calls_path = os.path.join(root, "bench_calls.json")
+
+    def stop(signum, frame):   # `timeout` sends SIGTERM: log this call, then exit (SAC resumes)
+        raise SystemExit(f"stopped by signal {signum}")
+
+    signal.signal(signal.SIGTERM, stop)
+    wall, start, finished = time.time(), time.perf_counter(), False
+    try:
+        api.build(preset_name, tasks, out, progress=True)
+        finished = True
+    finally:
+        os.makedirs(root, exist_ok=True)
+        calls = _calls_log(calls_path, {"started": wall, "seconds": round(time.perf_counter() - start, 1),
+                                        "tasks": tasks, "finished": finished})
+        print(f"this call: {calls[-1]['seconds']}s; calls so far: {len(calls)}, "
+              f"{sum(c['seconds'] for c in calls):.0f}s in all", flush=True)
+    manifest = Manifest(root)
     pieces = {k: v.get("info", {}).get("seconds") for k, v in manifest.pieces.items()}
     for name, secs in pieces.items():
         print(f"  {name}: {secs}s")
@@ -89,12 +146,11 @@ def main(argv=None):
     for name, entry in manifest.pieces.items():
         for rel in entry["outputs"]:
             if rel.endswith(".hdf5"):
-                sizes[rel] = os.path.getsize(os.path.join(out, preset_name, rel))
+                sizes[rel] = os.path.getsize(os.path.join(root, rel))
     print(json.dumps({"backend": jax.default_backend(), "device": str(jax.devices()[0]), "preset": preset_name,
-                      "tasks": tasks, "build_seconds": round(total, 1), "piece_seconds": pieces,
-                      "hdf5_bytes": sizes, "rollout_fused_env_steps_per_s": round(fused, 1),
-                      "rollout_baseline_env_steps_per_s": round(base, 1), "rollout_speedup": round(fused / base, 3),
-                      "out": out}))
+                      "tasks": tasks, "build_seconds_all_calls": round(sum(c["seconds"] for c in calls), 1),
+                      "calls": len(calls), "piece_seconds": pieces, "sac": sac_curves(root),
+                      "hdf5_bytes": sizes, **ratio, "out": out}))
 
 
 if __name__ == "__main__":

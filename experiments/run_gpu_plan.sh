@@ -11,6 +11,7 @@
 # iql (tree vs flat Adam, bf16, vmapped), mjx_hopper, mjx_hopper_warp (MJX's Warp backend), mjx_walker2d
 # (group: mjx), mjx_walker2d_warp, antmaze_large, antmaze_medium_full (group: antmaze, 4096 envs),
 # sac_hopper (SAC to expert), sac_hopper_warp (the same on Warp), datasets (full preset build),
+# datasets_hopper / datasets_walker2d / datasets_metaworld (the same build in parts; rerun to resume),
 # sharding (several GPUs). MJX steps install the wheels in .whl/ (mujoco, mujoco-mjx, ...). Limits
 # come from measured times (BENCHMARKS.md): sac_hopper, datasets and antmaze_goal_reacher each need a
 # call of their own.
@@ -93,10 +94,23 @@ for step in $(for s in "$@"; do expand "$s"; done); do
       --steps 20 --isolate 95 --variants optimised naive cells+ls50 cells+it4 --skip-dataset ;;
     antmaze_medium_full) wheels; run $step 540 python experiments/bench_antmaze.py --mazes medium --batches 4096 \
       --variants optimised naive --dataset-preset full ;;
-    sac_hopper) wheels; run $step 560 python experiments/bench_sac.py --tasks hopper --measure-steps 500 ;;
+    sac_hopper) wheels; run $step 560 python experiments/bench_sac.py --tasks hopper --measure-steps 500 \
+      --resume-dir /tmp/sac_resume --max-seconds 480 ;;
     sac_hopper_warp) wheels; warp_install && run $step 560 python experiments/bench_sac.py --tasks hopper \
-      --measure-steps 500 --impl warp ;;
+      --measure-steps 500 --impl warp --resume-dir /tmp/sac_resume --max-seconds 480 ;;
     datasets) wheels; run $step 560 python experiments/bench_datasets.py ;;
+    datasets_hopper|datasets_walker2d|datasets_metaworld)
+      # the full build, task family by task family, in /tmp (kept while the machine stays warm): a
+      # call cut off by its limit is resumed by the next call of the same step (SAC from its last
+      # checkpoint); the rollout ratio is measured by the first call only
+      case "$step" in
+        datasets_hopper) tasks="hopper-medium-replay hopper-medium-expert" ;;
+        datasets_walker2d) tasks="walker2d-medium-replay walker2d-medium-expert" ;;
+        *) tasks="sweep-into drawer-open button-press window-close" ;;
+      esac
+      skip=""; [ -f /tmp/prefmmt_build/full/bench_calls.json ] && skip="--skip-throughput"
+      wheels; run $step ${DATASETS_LIMIT:-560} python experiments/bench_datasets.py --out /tmp/prefmmt_build \
+        --tasks $tasks $skip ;;
     sharding) run $step 300 python experiments/bench_sharding.py ;;
     *) echo "unknown step $step" >&2; exit 2 ;;
   esac

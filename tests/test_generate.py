@@ -242,3 +242,46 @@ def test_manifest_merges_entries_of_two_writers(tmp_path):
     assert not Manifest(tmp_path).is_done("x", "h1")   # a missing output means not done
     with pytest.raises(PrefMMTInputError, match="did not write"):
         a.record("z", "h3", ["z.txt"])
+
+
+def test_kill_inside_sac_resumes_after_its_last_checkpoint(hopper_build, monkeypatch, tmp_path):
+    """A build killed inside SAC (after its first checkpoint) resumes from the resume file: the
+    medium-replay data equal the uninterrupted build's, and the resume file is gone afterwards."""
+    from prefmmt_jax.rl import sac
+    real, saves = sac.save_resume, []
+
+    def save_then_kill(path, state, meta):
+        real(path, state, meta)
+        saves.append(meta["chunks_done"])
+        raise Killed(path)
+
+    monkeypatch.setattr(sac, "save_resume", save_then_kill)
+    with pytest.raises(Killed):
+        api.build("test", ["hopper-medium-replay"], tmp_path, progress=False, env_factory=ENV_FACTORY)
+    root = os.path.join(tmp_path, "test")
+    ckdir = locomotion.sac_dir(root, "hopper")
+    assert saves == [LOCO.checkpoint_every]
+    assert [f for f in os.listdir(ckdir) if f.startswith("resume_")] != []
+    assert "hopper/sac+medium-replay" not in Manifest(root).pieces
+    later = []
+
+    def save_and_count(path, state, meta):   # the rerun must start after the saved checkpoint
+        later.append(meta["chunks_done"])
+        real(path, state, meta)
+
+    monkeypatch.setattr(sac, "save_resume", save_and_count)
+
+    def stop_after_sac(name):
+        raise Killed(name)
+
+    with pytest.raises(Killed, match="sac"):
+        api.build("test", ["hopper-medium-replay"], tmp_path, progress=False, env_factory=ENV_FACTORY,
+                  after_piece=stop_after_sac)
+    assert later == [LOCO.n_chunks]
+    assert [f for f in os.listdir(ckdir) if f.startswith("resume_")] == []
+    kind = "medium-replay"
+    ours = load_d4rl_hdf5(locomotion.dataset_path(root, "hopper", kind))
+    whole = load_d4rl_hdf5(locomotion.dataset_path(hopper_build["root"], "hopper", kind))
+    for key in ("observations", "actions", "rewards", "terminals", "timeouts", "infos/action_log_probs"):
+        np.testing.assert_array_equal(ours[key], whole[key])
+    assert Manifest(root).info("hopper/sac+medium-replay")["sac_train_seconds"] > 0

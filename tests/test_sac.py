@@ -1,4 +1,8 @@
-"""SAC on a tiny pure-JAX env: it learns, its buffer exports as D4RL rows, checkpoints round-trip."""
+"""SAC on a tiny pure-JAX env: it learns, its buffer exports as D4RL rows, checkpoints round-trip,
+a killed run resumes with the same numbers."""
+import dataclasses
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -171,3 +175,73 @@ def test_initial_state_can_be_donated():
     with pytest.raises(Exception, match="donate the same buffer twice"):
         donate({"a": shared, "b": shared})
     np.testing.assert_array_equal(np.asarray(donate({"a": fixed["b"]})["a"]), 2.0)
+
+
+RESUME_CONFIG = sac.SACConfig(n_envs=4, buffer_rows=200, batch_size=32, hidden_dims=(16,),
+                              steps_per_chunk=25, updates_per_step=2, random_steps=10, learning_starts=40)
+
+
+def _short_run(tmp_path, **kwargs):
+    return sac.train_sac(PointMass(), RESUME_CONFIG, sac.SACHparams(), jax.random.PRNGKey(5), n_chunks=6,
+                         checkpoint_every=2, progress=False, **kwargs)
+
+
+def _same_numbers(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_killed_run_resumes_with_the_same_numbers(tmp_path):
+    """A run killed after its second checkpoint, run again with the same resume file, ends with the
+    state (networks, optimisers, buffer, env lanes, RNG) and records of a run never interrupted."""
+    whole, whole_records, whole_history = _short_run(tmp_path)
+    resume = str(tmp_path / "resume.npz")
+    killed_at = []
+
+    class Killed(RuntimeError):
+        pass
+
+    def kill(state, record):
+        if record.index == 1:
+            killed_at.append(int(state.env_steps))
+            raise Killed
+    with pytest.raises(Killed):
+        _short_run(tmp_path, resume_path=resume, on_checkpoint=kill)
+    assert killed_at == [4 * 25] and os.path.isfile(resume)
+    state, records, history = _short_run(tmp_path, resume_path=resume)
+    _same_numbers(state, whole)
+    strip = lambda rs: [{**dataclasses.asdict(r), "train_seconds": None} for r in rs]
+    assert strip(records) == strip(whole_records) and len(records) == 3
+    np.testing.assert_equal(history, whole_history)
+    # train_seconds adds the killed call's time to the resumed call's
+    assert records[1].train_seconds > 0 and records[2].train_seconds > records[1].train_seconds
+    # a finished resume file returns the final state without running a chunk
+    again, again_records, _ = _short_run(tmp_path, resume_path=resume)
+    _same_numbers(again, whole)
+    assert [r.train_seconds for r in again_records] == [r.train_seconds for r in records]
+
+
+def test_stop_when_ends_after_that_checkpoint_and_resume_goes_on(tmp_path):
+    resume = str(tmp_path / "resume.npz")
+    state, records, _ = _short_run(tmp_path, resume_path=resume, stop_when=lambda r: r.index == 0)
+    assert len(records) == 1 and int(state.env_steps) == 2 * 25
+    state, records, _ = _short_run(tmp_path, resume_path=resume)
+    assert len(records) == 3 and int(state.env_steps) == 6 * 25
+
+
+def test_resume_file_of_another_run_is_refused(tmp_path):
+    resume = str(tmp_path / "resume.npz")
+    _short_run(tmp_path, resume_path=resume, stop_when=lambda r: True)
+    with pytest.raises(PrefMMTInputError, match="another SAC run") as err:
+        sac.train_sac(PointMass(), RESUME_CONFIG, sac.SACHparams(), jax.random.PRNGKey(6), n_chunks=6,
+                      checkpoint_every=2, progress=False, resume_path=resume)
+    assert err.value.field == "key"
+    # another network: the leaves' shapes differ; named by the first one that does
+    wider = dataclasses.replace(RESUME_CONFIG, hidden_dims=(32,))
+    template = sac.init_sac(PointMass(), wider, sac.SACHparams(), jax.random.PRNGKey(5))
+    with pytest.raises(PrefMMTInputError, match="same env and SACConfig"):
+        sac.load_resume(resume, template)
+    broken = tmp_path / "broken.npz"
+    broken.write_bytes(open(resume, "rb").read()[:1000])
+    with pytest.raises(PrefMMTInputError, match="not a readable SAC resume file"):
+        sac.load_resume(str(broken), template)

@@ -179,7 +179,7 @@ def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str,
         state, records, history = sac.train_sac(
             e, cfg, preset.sac_hparams, sac_key, preset.n_chunks, preset.checkpoint_every,
             checkpoint_dir=ckdir, evaluate=evaluate, progress=progress, desc=f"SAC {task}",
-            env_state=start)
+            env_state=start, resume_path=resume_path)
         medium = choose_medium(records, preset.medium_fraction)
         rows = sac.export_buffer(state.buffer, rows=medium.env_steps)
         attrs = base_attrs(task, "medium-replay", preset_name, seed,
@@ -194,9 +194,16 @@ def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str,
             r["path"] = os.path.relpath(r["path"], root) if r["path"] else None
         atomic_write_bytes(summary_path, json.dumps(summary, indent=1).encode())
         return {"medium_index": medium.index, "medium_eval_return": medium.eval_return,
-                "expert_eval_return": records[-1].eval_return}
+                "expert_eval_return": records[-1].eval_return,
+                "sac_train_seconds": records[-1].train_seconds}
 
+    # A killed build resumes SAC after its last checkpoint (the recipe hash names the file, so a
+    # changed recipe starts afresh); the file goes once the piece is recorded as done.
+    resume_path = os.path.join(ckdir, f"resume_{h_sac[:16]}.npz")
     manifest.run(f"{task}/sac+medium-replay", h_sac, [summary_path, mr_path], build_sac)
+    for name in os.listdir(ckdir) if os.path.isdir(ckdir) else ():
+        if name.startswith("resume_") and name.endswith(".npz"):
+            os.remove(os.path.join(ckdir, name))
     done(f"{task}/sac+medium-replay")
     with open(summary_path, "r", encoding="utf-8") as handle:
         summary = json.load(handle)

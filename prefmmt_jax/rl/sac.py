@@ -24,6 +24,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import time
+import zipfile
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import flax.serialization
@@ -33,7 +35,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from prefmmt_jax.data.atomic import atomic_write_bytes
+from prefmmt_jax.data.atomic import atomic_path, atomic_write_bytes
 from prefmmt_jax.envs.base import Env, EnvState
 from prefmmt_jax.envs.wrappers import AutoReset, EpisodeLimit, VmapWrapper
 from prefmmt_jax.errors import PrefMMTInputError
@@ -489,6 +491,47 @@ def load_actor_params(path: str, obs_dim: int, act_dim: int, hidden_dims: Tuple[
 
 
 # --------------------------------------------------------------------------------------------
+# Resume files: the whole training state (networks, optimisers, buffer, env lanes, RNG) as npz
+# --------------------------------------------------------------------------------------------
+
+def save_resume(path: str, state: SACState, meta: Dict[str, Any]) -> None:
+    """Every leaf of ``state`` as ``leaf_<i>`` plus ``meta`` (JSON bytes) in one npz, atomically.
+
+    npz, not pickle: loading it runs no code. The tree's structure comes from a template at load
+    time (``load_resume``), so the file holds only arrays."""
+    leaves = [np.asarray(leaf) for leaf in jax.device_get(jax.tree_util.tree_leaves(state))]
+    arrays = {f"leaf_{i:05d}": leaf for i, leaf in enumerate(leaves)}
+    arrays["meta"] = np.frombuffer(json.dumps(meta, sort_keys=True).encode(), dtype=np.uint8)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as handle:   # a handle: np.savez would append ".npz" to a name
+            np.savez(handle, **arrays)
+
+
+def load_resume(path: str, template: SACState) -> Tuple[SACState, Dict[str, Any]]:
+    """The state and meta saved by ``save_resume``; ``template`` (a fresh ``init_sac`` state of the
+    same env and config) gives the tree and every leaf's shape and dtype, which the file must match."""
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            meta = json.loads(bytes(npz["meta"]).decode())
+            stored = [npz[f"leaf_{i:05d}"] for i in range(len(leaves))]
+            extra = len(npz.files) - 1 - len(leaves)
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as err:
+        raise PrefMMTInputError(f"not a readable SAC resume file ({err})", file=path,
+                                expected=f"an npz with 'meta' and {len(leaves)} leaves") from err
+    if extra:
+        raise PrefMMTInputError(f"holds {len(leaves) + extra} leaves, this run's state has {len(leaves)}",
+                                file=path, field="leaves", expected=str(len(leaves)))
+    for i, (want, got) in enumerate(zip(leaves, stored)):
+        if np.shape(want) != got.shape or np.asarray(want).dtype != got.dtype:
+            raise PrefMMTInputError(
+                f"leaf {i} is {got.dtype}{list(got.shape)}, this run's state has "
+                f"{np.asarray(want).dtype}{list(np.shape(want))}", file=path, field=f"leaf_{i:05d}",
+                expected="a resume file of the same env and SACConfig")
+    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in stored]), meta
+
+
+# --------------------------------------------------------------------------------------------
 # Driver
 # --------------------------------------------------------------------------------------------
 
@@ -501,6 +544,7 @@ class CheckpointRecord:
     eval_return: float
     eval_returns: List[float]
     path: Optional[str]
+    train_seconds: Optional[float] = None   # wall-clock of training so far, summed over resumed runs
 
 
 def make_evaluator(env: Env, config: SACConfig, n_episodes: int, key: jax.Array, rollout_fns=None,
@@ -547,9 +591,19 @@ def train_sac(env: Env, config: SACConfig, hparams: SACHparams, key: jax.Array, 
               evaluate: Optional[Callable[[Any], np.ndarray]] = None,
               on_checkpoint: Optional[Callable[[SACState, CheckpointRecord], None]] = None,
               progress: bool = True, desc: str = "SAC", env_state: Optional[EnvState] = None,
+              resume_path: Optional[str] = None,
+              stop_when: Optional[Callable[[CheckpointRecord], bool]] = None,
               ) -> Tuple[SACState, List[CheckpointRecord], List[Dict]]:
     """Runs ``n_chunks`` jitted chunks; every ``checkpoint_every`` chunks (and at the end) evaluates
     the actor, saves a checkpoint (when ``checkpoint_dir`` is set) and calls ``on_checkpoint``.
+
+    With ``resume_path``, the whole training state is saved there at every checkpoint, and a call
+    that finds the file continues after its last checkpoint: a killed run loses at most
+    ``checkpoint_every`` chunks, and gives the same numbers as one never interrupted (the RNG is part
+    of the state). The file is kept after the last chunk; the caller removes it once it has stored
+    what it needs. A file of another run (config, hparams, key, chunk counts) is refused.
+    ``stop_when(record)`` returning True ends the run after that checkpoint (a target return, a
+    time budget); a resumed call goes on from there.
 
     Returns (final state, checkpoint records, per-chunk metrics)."""
     from tqdm.auto import tqdm
@@ -561,7 +615,21 @@ def train_sac(env: Env, config: SACConfig, hparams: SACHparams, key: jax.Array, 
         evaluate = make_evaluator(env, config, n_episodes=5, key=eval_key)
     records: List[CheckpointRecord] = []
     history: List[Dict] = []
-    bar = tqdm(range(n_chunks), desc=desc, disable=not progress, leave=False)
+    first, seconds_before = 0, 0.0
+    run = {"config": config.to_dict(), "hparams": {k: float(v) for k, v in dataclasses.asdict(hparams).items()},
+           "key": np.asarray(key).tolist(), "n_chunks": int(n_chunks), "checkpoint_every": int(checkpoint_every)}
+    if resume_path is not None and os.path.exists(resume_path):
+        state, meta = load_resume(resume_path, state)
+        for field in run:
+            if meta["run"].get(field) != run[field]:
+                raise PrefMMTInputError("the resume file belongs to another SAC run", file=resume_path,
+                                        field=field, expected=json.dumps(run[field]))
+        first, seconds_before = int(meta["chunks_done"]), float(meta["train_seconds"])
+        records = [CheckpointRecord(**r) for r in meta["records"]]
+        history = list(meta["history"])
+    started = time.perf_counter()
+    bar = tqdm(range(first, n_chunks), desc=desc, disable=not progress, leave=False,
+               initial=first, total=n_chunks)
     for i in bar:
         state, metrics = chunk(state, hparams)
         metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
@@ -572,7 +640,8 @@ def train_sac(env: Env, config: SACConfig, hparams: SACHparams, key: jax.Array, 
             rec = CheckpointRecord(index=len(records), env_steps=int(state.env_steps),
                                    transitions=int(state.env_steps) * config.n_envs,
                                    updates=int(state.updates), eval_return=float(returns.mean()),
-                                   eval_returns=[float(r) for r in returns], path=None)
+                                   eval_returns=[float(r) for r in returns], path=None,
+                                   train_seconds=round(seconds_before + time.perf_counter() - started, 2))
             if checkpoint_dir is not None:
                 path = os.path.join(checkpoint_dir, f"ckpt_{rec.index:04d}.msgpack")
                 rec.path = path
@@ -580,13 +649,20 @@ def train_sac(env: Env, config: SACConfig, hparams: SACHparams, key: jax.Array, 
                                          "hparams": {k: float(v) for k, v in
                                                      dataclasses.asdict(hparams).items()}})
             records.append(rec)
+            if resume_path is not None:   # first: a kill from here on loses no chunk
+                save_resume(resume_path, state, {
+                    "run": run, "chunks_done": i + 1, "train_seconds": rec.train_seconds,
+                    "records": [dataclasses.asdict(r) for r in records], "history": history})
             if on_checkpoint is not None:
                 on_checkpoint(state, rec)
             bar.set_postfix(eval=f"{rec.eval_return:.1f}", steps=rec.transitions)
+            if stop_when is not None and stop_when(rec):
+                break
     return state, records, history
 
 
 __all__ = ["SACConfig", "SACHparams", "SACState", "ReplayBuffer", "init_sac", "sac_update",
            "make_chunk_fn", "make_step_fn", "make_rollout_fn", "make_evaluator", "train_sac",
+           "save_resume", "load_resume",
            "export_buffer", "lanes_to_rows", "run_first_episodes", "save_agent", "load_actor_params",
            "batched_env", "unaliased", "CheckpointRecord", "MODE_SAMPLE", "MODE_DETERMINISTIC", "MODE_UNIFORM"]
