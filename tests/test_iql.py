@@ -1,10 +1,13 @@
 """IQL: losses against hand-computed values, learning a known optimal action, vmap == single runs,
 and one compilation per chunk shape."""
+import dataclasses
+import json
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from prefmmt_jax.errors import PrefMMTInputError
@@ -195,3 +198,89 @@ def test_flat_adam_gives_the_same_updates():
     moved = jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda x, y: jnp.abs(x - y).max(), states[0].critic.params,
                                                              tree.critic.params))
     assert max(float(m) for m in moved) > 1e-3  # the comparison is not between two untouched nets
+
+
+def _moments(opt_state):
+    """(mu, nu) leaves of an Adam state (optax.flatten keeps the inner ScaleByAdamState)."""
+    return jax.tree_util.tree_leaves(opt_state.mu), jax.tree_util.tree_leaves(opt_state.nu)
+
+
+def test_adam_moments_dtype_option_default_unchanged_and_validated():
+    """The default stays optax.scale_by_adam() (same directions bit for bit, float32 moments);
+    'bfloat16' stores mu and nu in bf16 for tree and flat Adam, through updates; bad values fail."""
+    assert iql.IQLConfig().adam_moments_dtype == "float32"
+    with pytest.raises(PrefMMTInputError, match="adam_moments_dtype.*bfloat16"):
+        iql.IQLConfig(adam_moments_dtype="float16")
+    bf16_cfg = iql.IQLConfig(hidden_dims=(32, 32), adam_moments_dtype="bfloat16", flat_adam=True)
+    assert iql.IQLConfig(**json.loads(json.dumps(dataclasses.asdict(bf16_cfg)))) == bf16_cfg
+
+    params = {"a": jnp.ones((3, 2)), "b": {"c": jnp.zeros(4)}}
+    grads = [jax.tree_util.tree_map(lambda p, i=i: jax.random.normal(jax.random.PRNGKey(i), p.shape), params)
+             for i in range(3)]
+    for flat in (False, True):
+        ours, ref = iql._adam(iql.IQLConfig(flat_adam=flat)), optax.scale_by_adam()
+        ref = optax.flatten(ref) if flat else ref
+        s_ours, s_ref = ours.init(params), ref.init(params)
+        for g in grads:
+            (d_ours, s_ours), (d_ref, s_ref) = ours.update(g, s_ours, params), ref.update(g, s_ref, params)
+            _leaves_close(d_ours, d_ref, atol=0)
+
+    for flat in (False, True):  # moment dtypes at init (lax.scan's carry check keeps them after)
+        for moments, dtype in (("float32", jnp.float32), ("bfloat16", jnp.bfloat16)):
+            mu, nu = _moments(iql._adam(iql.IQLConfig(flat_adam=flat, adam_moments_dtype=moments)).init(params))
+            assert {x.dtype for x in mu + nu} == {np.dtype(dtype)}, (flat, moments)
+            assert len(mu) == (1 if flat else 2)
+    # flat Adam with bf16 moments in IQL (the tree path trains in test_bf16_adam_moments_learn_bandit)
+    cfg = dataclasses.replace(TINY, flat_adam=True, adam_moments_dtype="bfloat16")
+    state = iql.init_state(cfg, iql.IQLHparams.locomotion(), jax.random.PRNGKey(9), 3, 2)
+    state, metrics = iql.update_chunk(state, iql_dataset(small_dataset()), 5)
+    for net in (state.actor, state.critic, state.value):
+        assert {x.dtype for x in sum(_moments(net.opt_state), [])} == {np.dtype(jnp.bfloat16)}
+        assert {x.dtype for x in jax.tree_util.tree_leaves(net.params)} == {np.dtype(np.float32)}
+    assert all(np.isfinite(float(v)) for v in metrics.values()) and int(state.step) == 5
+
+
+def test_bf16_adam_moments_track_float32_adam():
+    """Adam with bf16-stored moments against float32 Adam on the same gradients, 1000 elements:
+    g = 1 for 2000 steps, then g = 1.5. nu must follow g^2 from 1 to ~2.2 (stochastic rounding; plain
+    round-to-nearest would freeze it at 1.0, checked here too) and the directions must stay close and
+    unbiased."""
+    n, b2 = 1000, 0.999
+    params = jnp.zeros(n)
+    ref, ours = optax.scale_by_adam(), iql.scale_by_adam_bf16_moments()
+
+    def run(adam, g_value, steps, state):
+        def body(s, _):
+            d, s = adam.update(jnp.full(n, g_value), s, params)
+            return s, d
+        return jax.lax.scan(body, state, None, length=steps)
+
+    s_ref, s_ours = ref.init(params), ours.init(params)
+    for g_value, steps in ((1.0, 2000), (1.5, 3000)):
+        s_ref, d_ref = jax.jit(run, static_argnums=(0, 2))(ref, g_value, steps, s_ref)
+        s_ours, d_ours = jax.jit(run, static_argnums=(0, 2))(ours, g_value, steps, s_ours)
+    nu_ref, nu_ours = np.asarray(s_ref.nu), np.asarray(s_ours.nu.astype(jnp.float32))
+    assert nu_ref.mean() > 2.1                                         # it did move: 1 -> ~2.2
+    np.testing.assert_allclose(nu_ours.mean(), nu_ref.mean(), rtol=0.01)  # unbiased over elements
+    np.testing.assert_allclose(nu_ours, nu_ref, rtol=0.2)                 # per element: a few % noise
+    np.testing.assert_allclose(np.asarray(d_ours[-1]), np.asarray(d_ref[-1]), rtol=0.1)
+    np.testing.assert_allclose(np.mean(d_ours[-1]), np.mean(d_ref[-1]), rtol=0.01)  # mu not stuck short of g
+    frozen = jnp.bfloat16(1.0)
+    for _ in range(100):  # what round-to-nearest storage would do: the nu step is lost every time
+        frozen = (b2 * frozen.astype(jnp.float32) + (1 - b2) * 1.5 ** 2).astype(jnp.bfloat16)
+    assert float(frozen) == 1.0
+
+
+def test_bf16_adam_moments_learn_bandit():
+    """The bandit of test_iql_learns_bandit_optimal_action, with bf16 Adam moments: the same
+    tolerance as float32 (0.06; behaviour cloning gives ~0.15)."""
+    cfg = iql.IQLConfig(hidden_dims=(32, 32), batch_size=128, max_steps=3000, adam_moments_dtype="bfloat16")
+    hp = iql.IQLHparams.antmaze(actor_lr=1e-3, critic_lr=1e-3, value_lr=1e-3)
+    state = iql.init_state(cfg, hp, jax.random.PRNGKey(0), 1, 1)
+    state, _ = iql.update_chunk(state, iql_dataset(bandit_qdata()), 3000)
+    mu, nu = _moments(state.actor.opt_state)
+    assert {x.dtype for x in mu + nu} == {np.dtype(jnp.bfloat16)}
+    eval_s = jnp.linspace(-0.9, 0.9, 19)[:, None]
+    err = float(jnp.mean(jnp.abs(iql.actor_def(cfg, 1).deterministic(state.actor.params, eval_s) - 0.6 * eval_s)))
+    print("bf16-moments bandit |pi(s) - f(s)|:", err)
+    assert err < 0.06

@@ -6,6 +6,7 @@ Pure functions over an explicit `IQLState` pytree. One update, in IQL's order:
   3. Q  <- regression of both heads towards r + discount * mask * V_new(s')
   4. Q_target <- polyak(Q_target, Q, tau)
 Adam everywhere (lr 3e-4); the actor's lr follows a cosine decay over `max_steps`.
+`IQLConfig(adam_moments_dtype="bfloat16")` stores Adam's moments in bf16 (a speed knob for vmapped runs).
 
 Speed: `update_chunk` runs n updates as ONE jitted `lax.scan` that samples its own minibatches on
 the device; `update_runs` vmaps that over runs (seeds x reward relabellings x hparams) sharing the
@@ -30,6 +31,7 @@ from prefmmt_jax.rl.networks import (DoubleCritic, NormalTanhPolicy, ValueCritic
 from prefmmt_jax.rl.replay import dataset_size, sample_batch
 
 AWR_WEIGHT_CLIP = 100.0
+ADAM_MOMENT_DTYPES = ("float32", "bfloat16")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +47,9 @@ class IQLConfig:
     compute_dtype: str = "float32"    # "bfloat16": dense layers in bf16, params/losses float32
     flat_adam: bool = False           # Adam over one flat vector per network (a speed knob only:
                                       # fewer, larger kernels for one seed; extra copies when vmapped)
+    adam_moments_dtype: str = "float32"  # "bfloat16": Adam's mu and nu stored in bf16, math in float32
+                                         # (scale_by_adam_bf16_moments): half the moments' memory traffic,
+                                         # which bounds vmapped runs; numbers differ by the rounding
 
     def __post_init__(self):
         object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
@@ -55,6 +60,9 @@ class IQLConfig:
             raise PrefMMTInputError("counts must be positive", field="batch_size/max_steps/scan_unroll",
                                     expected=">= 1")
         check_network_settings(self.dropout, self.compute_dtype)
+        if self.adam_moments_dtype not in ADAM_MOMENT_DTYPES:
+            raise PrefMMTInputError(f"unknown Adam moments dtype {self.adam_moments_dtype!r}",
+                                    field="adam_moments_dtype", expected=f"one of {ADAM_MOMENT_DTYPES}")
 
 
 @struct.dataclass
@@ -150,10 +158,84 @@ def awr_actor_loss(log_probs: jax.Array, weights: jax.Array) -> jax.Array:
     return -jnp.mean(weights * log_probs)
 
 
+def _fmix32(x: jax.Array) -> jax.Array:
+    """MurmurHash3's 32-bit finaliser: every input bit flips each output bit with probability ~1/2."""
+    x = x ^ (x >> 16)
+    x = x * np.uint32(0x85EBCA6B)
+    x = x ^ (x >> 13)
+    x = x * np.uint32(0xC2B2AE35)
+    return x ^ (x >> 16)
+
+
+def _rounding_bits(grad: jax.Array, count: jax.Array, salt: int) -> jax.Array:
+    """Pseudo-random uint32 per element from (update count, leaf `salt`, element index, the gradient's
+    bits). Made inside the fused Adam kernel, so it costs no memory traffic and no PRNG state; the
+    count gives fresh bits every update, the gradient's bits make them differ between vmapped runs."""
+    index = jax.lax.iota(jnp.uint32, grad.size).reshape(grad.shape)
+    step = _fmix32(count.astype(jnp.uint32) * np.uint32(0x9E3779B1) + np.uint32(salt))
+    return _fmix32(_fmix32(index ^ step) ^ jax.lax.bitcast_convert_type(grad, jnp.uint32))
+
+
+def stochastic_round_bf16(x: jax.Array, noise: jax.Array) -> jax.Array:
+    """float32 -> bfloat16, rounding up (in magnitude) with probability equal to the dropped fraction
+    of an ulp, so E[result] = x. `noise`: uniform integers in [0, 2^16); added to the 16 bits that
+    bf16 drops, they carry into the kept part with exactly that probability. Non-finite values take
+    the plain cast: the carry would turn a nan such as CUDA's 0x7fffffff into -0."""
+    x = x.astype(jnp.float32)
+    raw = jax.lax.bitcast_convert_type(x, jnp.uint32)
+    kept = (raw + noise.astype(jnp.uint32)) >> 16
+    rounded = jax.lax.bitcast_convert_type(kept.astype(jnp.uint16), jnp.bfloat16)
+    return jnp.where(jnp.isfinite(x), rounded, x.astype(jnp.bfloat16))
+
+
+def scale_by_adam_bf16_moments(b1: float = 0.9, b2: float = 0.999,
+                               eps: float = 1e-8) -> optax.GradientTransformation:
+    """optax.scale_by_adam's direction (same defaults, same bias correction, same state type) with
+    both moments *stored* in bfloat16: each update reads them into float32, does Adam's math there,
+    returns the direction of the float32 moments, and stores them back rounded stochastically.
+
+    Why not round to nearest (what optax's `mu_dtype=jnp.bfloat16` does for mu; optax 0.2.9 has no
+    option for nu): an EMA step smaller than half a bf16 ulp (2^-9 to 2^-8 of the value) is lost.
+    For nu the step, 1e-3 of g^2 - nu, is that small unless g^2 exceeds 3 to 5 times nu, so nu would
+    never decay and would grow only on gradient spikes; for mu (step 0.1 of g - mu), steady
+    gradients leave it stuck up to 2-4 % short of g (2.6 % at g = 1.5).
+    Stochastic rounding is unbiased; it adds a few percent of noise to nu (the size of the EMA's own
+    sampling noise for noisy gradients) and less to mu. One hash per element feeds both roundings
+    (16 bits each).
+    """
+
+    def init_fn(params):
+        zeros = lambda p: jnp.zeros(jnp.shape(p), jnp.bfloat16)
+        return optax.ScaleByAdamState(count=jnp.zeros([], jnp.int32), mu=jax.tree_util.tree_map(zeros, params),
+                                      nu=jax.tree_util.tree_map(zeros, params))
+
+    def update_fn(updates, state, params=None):
+        del params
+        count = optax.safe_increment(state.count)
+        debias_mu = 1.0 - b1 ** count.astype(jnp.float32)
+        debias_nu = 1.0 - b2 ** count.astype(jnp.float32)
+        grads, treedef = jax.tree_util.tree_flatten(updates)
+        directions, mus, nus = [], [], []
+        for salt, (g, mu, nu) in enumerate(zip(grads, treedef.flatten_up_to(state.mu),
+                                               treedef.flatten_up_to(state.nu))):
+            g = g.astype(jnp.float32)
+            mu = b1 * mu.astype(jnp.float32) + (1.0 - b1) * g
+            nu = b2 * nu.astype(jnp.float32) + (1.0 - b2) * g * g
+            directions.append((mu / debias_mu) / (jnp.sqrt(nu / debias_nu) + eps))
+            bits = _rounding_bits(g, count, salt)
+            mus.append(stochastic_round_bf16(mu, bits & np.uint32(0xFFFF)))
+            nus.append(stochastic_round_bf16(nu, bits >> 16))
+        unflat = lambda leaves: jax.tree_util.tree_unflatten(treedef, leaves)
+        return unflat(directions), optax.ScaleByAdamState(count=count, mu=unflat(mus), nu=unflat(nus))
+
+    return optax.GradientTransformation(init_fn, update_fn)
+
+
 def _adam(config: IQLConfig) -> optax.GradientTransformation:
     """Adam's direction (lr is applied by hand so it can be a traced hparam); `flat_adam` runs it on
-    the network's leaves concatenated into one vector (same numbers, other kernel layout)."""
-    adam = optax.scale_by_adam()
+    the network's leaves concatenated into one vector (same numbers, other kernel layout). The
+    default (float32 moments) is optax.scale_by_adam() itself."""
+    adam = optax.scale_by_adam() if config.adam_moments_dtype == "float32" else scale_by_adam_bf16_moments()
     return optax.flatten(adam) if config.flat_adam else adam
 
 
