@@ -84,13 +84,15 @@ def _calls_log(path: str, entry=None):
 
 def sac_curves(root: str):
     """Per locomotion task: SAC's checkpoints (transitions, eval return, training seconds summed
-    over resumed calls) and the first one at the expert-ish target of bench_sac."""
+    over resumed calls) and the first one at the expert-ish target of bench_sac. Read from the
+    per-checkpoint records, so a call cut off inside SAC still reports the curve so far."""
     out = {}
     for task in TARGETS:
-        path = os.path.join(root, "sac", task, "checkpoints.json")
-        if not os.path.exists(path):
+        folder = os.path.join(root, "sac", task)
+        names = sorted(f for f in os.listdir(folder) if f.endswith(".msgpack.json")) if os.path.isdir(folder) else []
+        if not names:
             continue
-        ckpts = json.load(open(path))["checkpoints"]
+        ckpts = [json.load(open(os.path.join(folder, f))) for f in names]
         hit = next((c for c in ckpts if c["eval_return"] >= TARGETS[task]), None)
         out[task] = {"target_return": TARGETS[task],
                      "seconds_to_target": hit and hit.get("train_seconds"),
@@ -138,6 +140,7 @@ def main(argv=None):
                                         "tasks": tasks, "finished": finished})
         print(f"this call: {calls[-1]['seconds']}s; calls so far: {len(calls)}, "
               f"{sum(c['seconds'] for c in calls):.0f}s in all", flush=True)
+        print(json.dumps({"sac": sac_curves(root)}), flush=True)
     manifest = Manifest(root)
     pieces = {k: v.get("info", {}).get("seconds") for k, v in manifest.pieces.items()}
     for name, secs in pieces.items():
