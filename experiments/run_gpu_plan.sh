@@ -79,8 +79,8 @@ for step in $(for s in "$@"; do expand "$s"; done); do
       --batch-sizes 65536 --presets it4_floor default --plan full --impl warp jax --max-seconds 300 ;;
     mjx_walker2d_warp) wheels; warp_install && run $step 200 python experiments/bench_mjx_envs.py --envs walker2d \
       --batch-sizes 65536 --presets xml --plan full --impl warp --max-seconds 190 ;;
-    mjx_walker2d) wheels; run $step 200 python experiments/bench_mjx_envs.py --envs walker2d --batch-sizes 65536 \
-      --presets default --plan full --max-seconds 190 ;;
+    mjx_walker2d) wheels; run $step 330 python experiments/bench_mjx_envs.py --envs walker2d --batch-sizes 65536 \
+      --presets default --plan full --max-seconds 320 ;;
     line_search) wheels; run $step 330 python experiments/bench_line_search.py --envs ant_floor antmaze \
       --lanes 512 --ls 8 --steps 50 ;;
     antmaze_large) wheels; run $step 540 python experiments/bench_antmaze.py --mazes large --batches 4096 \
