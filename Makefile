@@ -22,7 +22,7 @@ reproduce-table1:
 	  $(if $(D4RL_DIR),--d4rl_dir $(D4RL_DIR)) $(if $(LABELS_DIR),--labels_dir $(LABELS_DIR) --trust_pickle)
 
 datasets:
-	$(PYTHON) -m prefmmt_jax.generate.cli --preset $(PRESET)
+	$(PYTHON) -m prefmmt_jax.generate.cli --preset $(PRESET) $(if $(MJX_IMPL),--mjx-impl $(MJX_IMPL))
 
 datasets-tiny:
 	$(PYTHON) -m prefmmt_jax.generate.cli --preset tiny

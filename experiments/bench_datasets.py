@@ -4,6 +4,7 @@
     python experiments/bench_datasets.py                  # GPU: full preset, hopper + walker2d + MetaWorld
     python experiments/bench_datasets.py --quick          # CPU smoke: `test` preset, hopper + drawer-open
     python experiments/bench_datasets.py --out DIR        # keep the data (default: a temp dir)
+    python experiments/bench_datasets.py --mjx-impl warp  # locomotion data on MJX's Warp backend
 
 A build longer than one device call resumes: run it again with the same ``--out`` (SAC goes on
 from its last checkpoint). Each call is logged in ``<out>/<preset>/bench_calls.json``; the build's
@@ -31,17 +32,17 @@ from bench_sac import TARGETS   # same directory: the expert-ish returns
 from prefmmt_jax.data.atomic import atomic_write_bytes
 from prefmmt_jax.envs.wrappers import AutoReset, EpisodeLimit, VmapWrapper
 from prefmmt_jax.generate import api
-from prefmmt_jax.generate.locomotion import make_task_env
+from prefmmt_jax.generate.locomotion import MJX_IMPLS, build_solver, make_task_env
 from prefmmt_jax.generate.manifest import Manifest
 from prefmmt_jax.generate.presets import get_preset
 from prefmmt_jax.rl import sac
 from prefmmt_jax.rl.networks import TanhGaussianPolicy
 
 
-def rollout_throughput(task: str, preset, n_steps: int):
+def rollout_throughput(task: str, preset, n_steps: int, mjx_impl: str = "jax"):
     """(fused env-steps/s, per-step env-steps/s) for the dataset collector's lane count."""
     loco = preset.locomotion
-    env = make_task_env(task, loco.episode_length)
+    env = make_task_env(task, loco.episode_length, solver=build_solver(loco, mjx_impl))
     lanes = loco.rollout_envs
     actor = TanhGaussianPolicy(hidden_dims=loco.sac.hidden_dims, action_dim=env.action_size)
     params = actor.init_params(jax.random.PRNGKey(0), env.observation_size)
@@ -109,6 +110,8 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", default=None, help="build here (keep it to resume a killed build)")
     p.add_argument("--tasks", nargs="+", default=None)
+    p.add_argument("--mjx-impl", choices=MJX_IMPLS, default="jax",
+                   help="MJX backend of the locomotion data (warp needs warp-lang)")
     p.add_argument("--skip-throughput", action="store_true",
                    help="no rollout ratio (a later call of a resumed build has printed it)")
     args = p.parse_args(argv)
@@ -117,7 +120,7 @@ def main(argv=None):
     tasks = args.tasks or (["hopper-medium-replay", "drawer-open"] if args.quick else list(api.TABLE1_TASKS))
     ratio = {}
     if not args.skip_throughput:
-        fused, base = rollout_throughput("hopper", preset, 100 if args.quick else 1000)
+        fused, base = rollout_throughput("hopper", preset, 100 if args.quick else 1000, args.mjx_impl)
         print(f"rollout hopper x{preset.locomotion.rollout_envs} lanes: fused {fused:.0f} env-steps/s vs "
               f"per-step {base:.0f} -> x{fused / base:.2f}", flush=True)
         ratio = {"rollout_fused_env_steps_per_s": round(fused, 1),
@@ -132,12 +135,12 @@ def main(argv=None):
     signal.signal(signal.SIGTERM, stop)
     wall, start, finished = time.time(), time.perf_counter(), False
     try:
-        api.build(preset_name, tasks, out, progress=True)
+        api.build(preset_name, tasks, out, progress=True, mjx_impl=args.mjx_impl)
         finished = True
     finally:
         os.makedirs(root, exist_ok=True)
         calls = _calls_log(calls_path, {"started": wall, "seconds": round(time.perf_counter() - start, 1),
-                                        "tasks": tasks, "finished": finished})
+                                        "tasks": tasks, "mjx_impl": args.mjx_impl, "finished": finished})
         print(f"this call: {calls[-1]['seconds']}s; calls so far: {len(calls)}, "
               f"{sum(c['seconds'] for c in calls):.0f}s in all", flush=True)
         print(json.dumps({"sac": sac_curves(root)}), flush=True)
@@ -151,7 +154,7 @@ def main(argv=None):
             if rel.endswith(".hdf5"):
                 sizes[rel] = os.path.getsize(os.path.join(root, rel))
     print(json.dumps({"backend": jax.default_backend(), "device": str(jax.devices()[0]), "preset": preset_name,
-                      "tasks": tasks, "build_seconds_all_calls": round(sum(c["seconds"] for c in calls), 1),
+                      "tasks": tasks, "mjx_impl": args.mjx_impl, "build_seconds_all_calls": round(sum(c["seconds"] for c in calls), 1),
                       "calls": len(calls), "piece_seconds": pieces, "sac": sac_curves(root),
                       "hdf5_bytes": sizes, **ratio, "out": out}))
 

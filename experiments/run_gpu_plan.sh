@@ -108,9 +108,11 @@ for step in $(for s in "$@"; do expand "$s"; done); do
         datasets_walker2d) tasks="walker2d-medium-replay walker2d-medium-expert" ;;
         *) tasks="sweep-into drawer-open button-press window-close" ;;
       esac
-      skip=""; [ -f /tmp/prefmmt_build/full/bench_calls.json ] && skip="--skip-throughput"
-      wheels; run $step ${DATASETS_LIMIT:-560} python experiments/bench_datasets.py --out /tmp/prefmmt_build \
-        --tasks $tasks $skip ;;
+      # MJX_IMPL=warp: the locomotion data on Warp (in its own folder, so a JAX build is kept)
+      impl=${MJX_IMPL:-jax}; dir=/tmp/prefmmt_build; [ "$impl" = warp ] && dir=/tmp/prefmmt_build_warp
+      skip=""; [ -f $dir/full/bench_calls.json ] && skip="--skip-throughput"
+      wheels; { [ "$impl" = jax ] || warp_install; } && run $step ${DATASETS_LIMIT:-560} \
+        python experiments/bench_datasets.py --out $dir --tasks $tasks --mjx-impl $impl $skip ;;
     sharding) run $step 300 python experiments/bench_sharding.py ;;
     *) echo "unknown step $step" >&2; exit 2 ;;
   esac

@@ -285,3 +285,34 @@ def test_kill_inside_sac_resumes_after_its_last_checkpoint(hopper_build, monkeyp
     for key in ("observations", "actions", "rewards", "terminals", "timeouts", "infos/action_log_probs"):
         np.testing.assert_array_equal(ours[key], whole[key])
     assert Manifest(root).info("hopper/sac+medium-replay")["sac_train_seconds"] > 0
+
+
+def test_warp_backend_is_part_of_the_recipe(hopper_build, monkeypatch, tmp_path):
+    """`mjx_impl="warp"` reaches the env as MJX's Warp solver (buffer for the widest rollout, the
+    XML's line search), changes the recipe hash and is written into the files; the default JAX
+    build keeps the hash it always had (the recipe without a backend entry)."""
+    from prefmmt_jax.generate.presets import recipe_hash
+    seen = []
+
+    def stand_in(task, episode_length, solver=None):   # no warp-lang on CI: the point mass again
+        seen.append(solver)
+        return _toy_factory(task, episode_length)
+
+    monkeypatch.setattr(locomotion, "make_task_env", stand_in)
+
+    def stop_after_sac(name):
+        raise Killed(name)
+
+    with pytest.raises(Killed):
+        api.build("test", ["hopper-medium-replay"], tmp_path, progress=False, mjx_impl="warp",
+                  after_piece=stop_after_sac)
+    assert len(seen) == 1 and seen[0].impl == "warp" and seen[0].ls_iterations is None
+    assert seen[0].warp_lanes == max(LOCO.sac.n_envs, LOCO.eval_episodes, LOCO.rollout_envs,
+                                     LOCO.reference_episodes)
+    warp_hash = Manifest(os.path.join(tmp_path, "test")).pieces["hopper/sac+medium-replay"]["hash"]
+    jax_hash = Manifest(hopper_build["root"]).pieces["hopper/sac+medium-replay"]["hash"]
+    assert jax_hash == recipe_hash("sac", "hopper", "test", LOCO, PRESET.seed) != warp_hash
+    attrs = load_d4rl_hdf5(locomotion.dataset_path(os.path.join(tmp_path, "test"), "hopper", "medium-replay"))["attrs"]
+    assert attrs["mjx_impl"] == "warp"
+    with pytest.raises(PrefMMTInputError, match="mjx_impl"):
+        api.build("test", ["hopper-medium-replay"], tmp_path, progress=False, mjx_impl="cuda")

@@ -78,11 +78,12 @@ def _write_references(root: str, cache_dir, preset_name: str, task: str, entry: 
 
 def build(preset: str, tasks: Iterable[str], cache_dir=None, progress: bool = True,
           after_piece: Optional[Callable[[str], None]] = None, env_factory: Optional[Callable] = None,
-          metaworld_preset=None) -> Dict[str, Dict]:
+          metaworld_preset=None, mjx_impl: str = "jax") -> Dict[str, Dict]:
     """Build everything ``tasks`` need under ``<cache_dir>/<preset>``; skip finished pieces.
 
     ``after_piece(name)`` is called after every piece (done or skipped): the tests use it to
-    simulate a kill. Returns ``{task: ensure_task_data-style paths}``."""
+    simulate a kill. ``mjx_impl`` ("jax" | "warp") is the locomotion data's MJX backend (see
+    ``locomotion.build_task``; AntMaze stays on JAX). Returns ``{task: ensure_task_data-style paths}``."""
     from tqdm.auto import tqdm
 
     cache_dir = os.fspath(cache_dir if cache_dir is not None else data_cache_dir())
@@ -107,7 +108,8 @@ def build(preset: str, tasks: Iterable[str], cache_dir=None, progress: bool = Tr
             continue
         if domain == "locomotion":
             paths = locomotion.build_task(base, spec.locomotion, preset, root, manifest, spec.seed,
-                                          env_factory=env_factory, progress=progress, after_piece=after_piece)
+                                          env_factory=env_factory, progress=progress, after_piece=after_piece,
+                                          mjx_impl=mjx_impl)
             import json
             with open(paths["references"], "r", encoding="utf-8") as handle:
                 ref_file = _write_references(root, cache_dir, preset, base, json.load(handle))

@@ -24,6 +24,8 @@ def parse_args(argv=None):
     p.add_argument("--tasks", nargs="+", default=list(TABLE1_TASKS),
                    help="Table 1 task names (hopper-medium-replay, sweep-into, ...), hopper/walker2d, or antmaze-*")
     p.add_argument("--out", default=None, help="cache dir (default $PREFMMT_DATA or ~/.cache/prefmmt_jax)")
+    p.add_argument("--mjx-impl", choices=["jax", "warp"], default="jax",
+                   help="MJX backend of the hopper / walker2d data (warp: needs warp-lang; faster on a GPU)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--no-compile-cache", action="store_true",
                    help="do not use a persistent jax compilation cache under <out>/jax_cache")
@@ -42,7 +44,7 @@ def main(argv=None) -> int:
         jax.config.update("jax_compilation_cache_dir", os.path.join(out, "jax_cache"))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     start = time.time()
-    results = build(args.preset, args.tasks, out, progress=not args.no_progress)
+    results = build(args.preset, args.tasks, out, progress=not args.no_progress, mjx_impl=args.mjx_impl)
     summary = {"preset": args.preset, "out": os.path.join(out, args.preset), "seconds": round(time.time() - start, 1),
                "tasks": {k: {"hdf5": v.get("hdf5"), "labels": {t: v["labels"][t]["pt_dir"]
                                                               for t in ("synthetic", "scripted")}

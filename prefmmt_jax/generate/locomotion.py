@@ -59,11 +59,28 @@ def make_task_env(task: str, episode_length: int, solver=None):
     return make_locomotion(task, solver=solver, episode_length=episode_length)
 
 
-def _env(task: str, preset: LocomotionPreset, env_factory: Optional[Callable] = None):
-    key = ("env", task, preset.episode_length, env_factory)
+MJX_IMPLS = ("jax", "warp")
+
+
+def build_solver(preset: LocomotionPreset, mjx_impl: str):
+    """The build's MJX solver: None (the library's JAX default) or MJX's Warp backend, with the
+    XML's line search (Warp stops it early) and a contact buffer for the widest rollout."""
+    if mjx_impl not in MJX_IMPLS:
+        raise PrefMMTInputError(f"unknown MJX backend {mjx_impl!r}", field="mjx_impl", expected=f"one of {MJX_IMPLS}")
+    if mjx_impl == "jax":
+        return None
+    from prefmmt_jax.envs import MjxSolverConfig
+    lanes = max(preset.sac.n_envs, preset.eval_episodes, preset.rollout_envs, preset.reference_episodes)
+    return MjxSolverConfig(impl="warp", warp_lanes=lanes, ls_iterations=None)
+
+
+def _env(task: str, preset: LocomotionPreset, env_factory: Optional[Callable] = None, solver=None):
+    key = ("env", task, preset.episode_length, env_factory, solver)
     if key not in _COMPILED:
-        factory = env_factory or make_task_env
-        _COMPILED[key] = factory(task, preset.episode_length)
+        if env_factory is not None:   # the tests' stand-in envs have no physics backend
+            _COMPILED[key] = env_factory(task, preset.episode_length)
+        else:
+            _COMPILED[key] = make_task_env(task, preset.episode_length, solver=solver)
     return _COMPILED[key]
 
 
@@ -75,11 +92,12 @@ def _rollout_fns(task: str, preset: LocomotionPreset, env, n_envs: int):
     return _COMPILED[key]
 
 
-def base_attrs(task: str, kind: str, preset_name: str, seed: int, policy: str, recipe: str) -> Dict:
+def base_attrs(task: str, kind: str, preset_name: str, seed: int, policy: str, recipe: str,
+               mjx_impl: str = "jax") -> Dict:
     return {"env": dataset_id(task, kind), "task": task, "dataset": kind, "policy": policy,
             "recipe": recipe, "preset": preset_name, "version": __version__, "seed": int(seed),
             "synthetic": True, "source": "prefmmt_jax (MJX re-creation of D4RL's recipe; not D4RL data)",
-            "max_episode_steps": 1000}
+            "max_episode_steps": 1000, "mjx_impl": mjx_impl}
 
 
 def to_d4rl(rows: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
@@ -143,8 +161,13 @@ def choose_medium(records: List[sac.CheckpointRecord], fraction: float) -> sac.C
 
 def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str, manifest, seed: int,
                env_factory: Optional[Callable] = None, progress: bool = True,
-               after_piece: Optional[Callable[[str], None]] = None) -> Dict[str, str]:
-    """All four datasets + references of one task, piece by piece through ``manifest``."""
+               after_piece: Optional[Callable[[str], None]] = None, mjx_impl: str = "jax") -> Dict[str, str]:
+    """All four datasets + references of one task, piece by piece through ``manifest``.
+
+    ``mjx_impl="warp"`` simulates on MJX's Warp backend (warp-lang needed; faster on a GPU). The
+    backend is part of the recipe (a rebuild under the other one replaces the files) and of every
+    file's attrs; the default JAX backend keeps the hashes it always had."""
+    solver = build_solver(preset, mjx_impl)
     cfg = preset.sac
     if cfg.buffer_rows < preset.n_chunks * cfg.steps_per_chunk:
         raise PrefMMTInputError("the replay buffer would wrap before training ends", field="buffer_rows",
@@ -152,7 +175,8 @@ def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str,
     cfg = dataclasses.replace(cfg, episode_length=preset.episode_length)
     key = jax.random.PRNGKey(seed)
     sac_key, med_key, exp_key, ref_key = jax.random.split(jax.random.fold_in(key, TASKS.index(task)), 4)
-    h_sac = recipe_hash("sac", task, preset_name, preset, seed)
+    h_sac = recipe_hash("sac", task, preset_name, preset, seed,
+                        *(() if mjx_impl == "jax" else ({"mjx_impl": mjx_impl},)))
     ckdir = sac_dir(root, task)
     summary_path = os.path.join(ckdir, "checkpoints.json")
     mr_path = dataset_path(root, task, "medium-replay")
@@ -162,7 +186,7 @@ def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str,
     def get_env():
         nonlocal env
         if env is None:
-            env = _env(task, preset, env_factory)
+            env = _env(task, preset, env_factory, solver)
         return env
 
     def build_sac():
@@ -183,7 +207,8 @@ def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str,
         medium = choose_medium(records, preset.medium_fraction)
         rows = sac.export_buffer(state.buffer, rows=medium.env_steps)
         attrs = base_attrs(task, "medium-replay", preset_name, seed,
-                           f"SAC replay buffer up to checkpoint {medium.index}", "replay buffer up to the medium checkpoint")
+                           f"SAC replay buffer up to checkpoint {medium.index}", "replay buffer up to the medium checkpoint",
+                           mjx_impl)
         attrs.update(medium_checkpoint=medium.index, medium_eval_return=medium.eval_return,
                      expert_eval_return=records[-1].eval_return, quality_note=preset.policy_quality_note)
         write_d4rl_hdf5(mr_path, to_d4rl(rows), attrs)
@@ -218,7 +243,8 @@ def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str,
         def build():
             rows = collect(task, preset, get_env(), actor_of(index), n, rkey, sac.MODE_SAMPLE)
             attrs = base_attrs(task, kind, preset_name, seed, f"SAC checkpoint {index} (sampled actions)",
-                               f"{kind}: rollouts of the {'final' if kind == 'expert' else 'medium'} policy")
+                               f"{kind}: rollouts of the {'final' if kind == 'expert' else 'medium'} policy",
+                               mjx_impl)
             rets = episode_returns(rows)
             attrs.update(checkpoint=index, checkpoint_eval_return=ckpts[index]["eval_return"],
                          mean_episode_return=float(rets.mean()), n_episodes=int(len(rets)),
@@ -240,7 +266,7 @@ def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str,
         exp = load_d4rl_hdf5(dataset_path(root, task, "expert"))
         rows = stitch(med, exp, preset.medium_expert_max)
         attrs = base_attrs(task, "medium-expert", preset_name, seed, "medium + expert",
-                           "D4RL stitch: medium cut at its last terminal/timeout, then expert, capped")
+                           "D4RL stitch: medium cut at its last terminal/timeout, then expert, capped", mjx_impl)
         attrs.update(cap=preset.medium_expert_max, quality_note=preset.policy_quality_note)
         write_d4rl_hdf5(me_path, rows, attrs)
 
@@ -262,6 +288,7 @@ def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str,
             out[name] = float(np.mean(rets))
         entry = {"random": out["random"], "expert": out["expert"], "n_episodes": n_ep,
                  "preset": preset_name, "episode_length": preset.episode_length,
+                 "mjx_impl": mjx_impl,
                  "note": ("random = uniform actions; expert = final SAC checkpoint, deterministic; "
                           f"measured in our MJX env. {preset.policy_quality_note}")}
         if entry["expert"] <= entry["random"]:
