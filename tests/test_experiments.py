@@ -136,6 +136,39 @@ def test_runner_reruns_records_made_under_other_settings(tmp_path):
     assert checkpoint_dir(cfg.replace(reward_epochs=7), "hopper-medium-replay", "PT", 0) != d
 
 
+def test_iql_speed_knobs_reach_iql_and_only_their_records_rerun(tmp_path, monkeypatch):
+    """`iql_compute_dtype` / `iql_adam_moments`: float32 (the default) leaves the fingerprint as it
+    was, so earlier records stay valid; bfloat16 enters it (IQL reruns) and reaches IQLConfig."""
+    from types import SimpleNamespace
+    from prefmmt_jax.experiments import cli, stages as real_stages
+    from prefmmt_jax.rl import iql
+
+    cfg = small_config(tmp_path, tasks=("hopper-medium-replay",), methods=("IQL",), seeds=(0,))
+    assert not {"iql_compute_dtype", "iql_adam_moments"} & set(cfg.fingerprint("hopper-medium-replay"))
+    fast = cfg.replace(iql_compute_dtype="bfloat16", iql_adam_moments="bfloat16")
+    assert fast.fingerprint("hopper-medium-replay")["iql_adam_moments"] == "bfloat16"
+    stages, calls, _ = counting_stages()
+    for c in (cfg, cfg, fast):
+        run_table1(c, stages, progress=False, write_outputs=False, log=lambda *_: None)
+    assert calls[("iql", "hopper-medium-replay")] == 2
+    with pytest.raises(PrefMMTInputError, match="iql_adam_moments"):
+        cfg.replace(iql_adam_moments="float16")
+    args = cli.build_parser().parse_args(["--quick", "--iql_compute_dtype", "bfloat16", "--iql_adam_moments", "bfloat16"])
+    assert cli.config_from_args(args).iql_adam_moments == "bfloat16"
+
+    seen = {}
+
+    def record(**kwargs):
+        seen.update(kwargs)
+        raise Boom
+
+    monkeypatch.setattr(iql, "IQLConfig", record)
+    with pytest.raises(Boom):
+        real_stages.train_iql(fast, SimpleNamespace(spec=SimpleNamespace(name="hopper-medium-replay")),
+                              None, [0], ["IQL"])
+    assert seen["compute_dtype"] == "bfloat16" and seen["adam_moments_dtype"] == "bfloat16"
+
+
 # ----------------------------------------------------------------------------- records
 def test_records_round_trip_and_torn_last_line(tmp_path):
     store = ResultStore(tmp_path / "r.jsonl")

@@ -35,6 +35,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iql_updates", type=int, default=None)
     p.add_argument("--reward_epochs", type=int, default=None)
     p.add_argument("--seq_len", type=int, default=None, help="relabel window length (PT default 25)")
+    p.add_argument("--iql_compute_dtype", choices=["float32", "bfloat16"], default=None,
+                   help="IQL's dense layers (bfloat16: faster on a GPU, other numbers)")
+    p.add_argument("--iql_adam_moments", choices=["float32", "bfloat16"], default=None,
+                   help="IQL's Adam moments (bfloat16: stochastic rounding, faster when vmapped)")
     p.add_argument("--render_only", action="store_true", help="only rebuild tables/plots from the records")
     p.add_argument("--no_progress", action="store_true")
     p.add_argument("--no_compile_cache", action="store_true",
@@ -51,7 +55,7 @@ def config_from_args(args) -> tcfg.Table1Config:
                 value = tuple(tcfg.task_spec(t).name for t in value)
             overrides[name] = value
     for name in ("results_dir", "data_source", "data_preset", "labels_dir", "cache_dir",
-                 "iql_updates", "reward_epochs", "seq_len"):
+                 "iql_updates", "reward_epochs", "seq_len", "iql_compute_dtype", "iql_adam_moments"):
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)
     d4rl_dir = args.d4rl_dir or os.environ.get("D4RL_DATASET_DIR")

@@ -110,6 +110,10 @@ class Table1Config:
     iql_batch_size: int = 256
     iql_hidden: tuple[int, ...] = (256, 256)
     iql_chunk: int = 5_000               # updates per jitted scan call (progress granularity)
+    # IQL speed knobs (rl.iql.IQLConfig; float32 = PT's numbers): bf16 dense layers gave x1.37 and
+    # bf16 Adam moments x1.10 for 256 vmapped runs on an H100 (BENCHMARKS.md); they change the numbers
+    iql_compute_dtype: str = "float32"
+    iql_adam_moments: str = "float32"
     # CPL (prefmmt_model.md §5.4)
     cpl_updates: int = 500_000
     cpl_batch_size: int = 48              # pairs (= CPL's 96 segments)
@@ -146,6 +150,10 @@ class Table1Config:
         if self.query_len is not None and self.query_len < 1:
             raise PrefMMTInputError(f"query_len must be >= 1, got {self.query_len}", field="query_len",
                                     expected="a positive integer or None (the labels' length)")
+        for knob in ("iql_compute_dtype", "iql_adam_moments"):
+            if getattr(self, knob) not in ("float32", "bfloat16"):
+                raise PrefMMTInputError(f"{knob} must be float32 or bfloat16, got {getattr(self, knob)!r}",
+                                        field=knob, expected="float32 | bfloat16")
         for name in ("num_query", "seq_len", "reward_epochs", "iql_updates",
                      "iql_batch_size", "iql_chunk", "cpl_updates", "reward_batch_size"):
             if getattr(self, name) < 1:
@@ -196,6 +204,9 @@ class Table1Config:
         fp = {k: getattr(self, k) for k in keys}
         fp["iql_hidden"] = list(self.iql_hidden)
         fp["cpl_hidden"] = list(self.cpl_hidden)
+        for knob in ("iql_compute_dtype", "iql_adam_moments"):   # only when set: older records stay valid
+            if getattr(self, knob) != "float32":
+                fp[knob] = getattr(self, knob)
         fp["eval"] = dataclasses.asdict(self.eval_schedule(task))
         fp["source"] = self.source_for(task)
         return fp

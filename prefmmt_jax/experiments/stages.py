@@ -242,7 +242,8 @@ def train_iql(cfg: Table1Config, data: TaskData, rewards: np.ndarray, seeds: Seq
 
     settings = cfg.iql_settings(data.spec.name)
     iql_cfg = iql.IQLConfig(hidden_dims=tuple(cfg.iql_hidden), batch_size=cfg.iql_batch_size,
-                            max_steps=cfg.iql_updates)
+                            max_steps=cfg.iql_updates, compute_dtype=cfg.iql_compute_dtype,
+                            adam_moments_dtype=cfg.iql_adam_moments)
     hparams = iql.IQLHparams(expectile=settings.expectile, temperature=settings.temperature)
     shared = {k: v for k, v in replay.iql_dataset(data.dataset).items() if k != "rewards"}
 
