@@ -143,7 +143,8 @@ def main(argv=None):
                                         "tasks": tasks, "mjx_impl": args.mjx_impl, "finished": finished})
         print(f"this call: {calls[-1]['seconds']}s; calls so far: {len(calls)}, "
               f"{sum(c['seconds'] for c in calls):.0f}s in all", flush=True)
-        print(json.dumps({"sac": sac_curves(root)}), flush=True)
+        curves = sac_curves(root)
+        print(json.dumps({"sac": curves}), flush=True)
     manifest = Manifest(root)
     pieces = {k: v.get("info", {}).get("seconds") for k, v in manifest.pieces.items()}
     for name, secs in pieces.items():
@@ -155,7 +156,7 @@ def main(argv=None):
                 sizes[rel] = os.path.getsize(os.path.join(root, rel))
     print(json.dumps({"backend": jax.default_backend(), "device": str(jax.devices()[0]), "preset": preset_name,
                       "tasks": tasks, "mjx_impl": args.mjx_impl, "build_seconds_all_calls": round(sum(c["seconds"] for c in calls), 1),
-                      "calls": len(calls), "piece_seconds": pieces, "sac": sac_curves(root),
+                      "calls": len(calls), "piece_seconds": pieces, "sac": curves,
                       "hdf5_bytes": sizes, **ratio, "out": out}))
 
 

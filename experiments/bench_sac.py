@@ -29,8 +29,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 import jax
 import numpy as np
 
-from prefmmt_jax.envs import MjxSolverConfig
-from prefmmt_jax.generate.locomotion import make_task_env
+from prefmmt_jax.generate.locomotion import MJX_IMPLS, build_solver, make_task_env
 from prefmmt_jax.generate.presets import get_preset
 from prefmmt_jax.rl import sac
 
@@ -109,7 +108,7 @@ def main(argv=None):
     p.add_argument("--tasks", nargs="+", default=["hopper", "walker2d"])
     p.add_argument("--measure-steps", type=int, default=None, help="env steps timed for the throughput ratio")
     p.add_argument("--max-chunks", type=int, default=None, help="chunks for the time-to-target run")
-    p.add_argument("--impl", choices=["jax", "warp"], default="jax", help="MJX backend of every rollout")
+    p.add_argument("--impl", choices=MJX_IMPLS, default="jax", help="MJX backend of every rollout")
     p.add_argument("--resume-dir", default=None,
                    help="keep the time-to-target run's state here; a later call goes on from it")
     p.add_argument("--max-seconds", type=float, default=None,
@@ -124,11 +123,7 @@ def main(argv=None):
     results = {"backend": jax.default_backend(), "device": str(jax.devices()[0]), "quick": args.quick,
                "impl": args.impl, "sac_config": preset.sac.to_dict(), "tasks": {}}
     for task in tasks:
-        solver = None
-        if args.impl == "warp":
-            lanes = max(preset.sac.n_envs, preset.eval_episodes, preset.rollout_envs)
-            solver = MjxSolverConfig(impl="warp", warp_lanes=lanes, ls_iterations=None)
-        env = make_task_env(task, preset.episode_length, solver=solver)
+        env = make_task_env(task, preset.episode_length, solver=build_solver(preset, args.impl))
         resume = None
         if args.resume_dir:
             os.makedirs(args.resume_dir, exist_ok=True)

@@ -17,6 +17,7 @@ from prefmmt_jax.generate.presets import PRESETS
 
 def parse_args(argv=None):
     from prefmmt_jax.generate.api import TABLE1_TASKS
+    from prefmmt_jax.generate.locomotion import MJX_IMPLS
 
     p = argparse.ArgumentParser(prog="prefmmt-datasets", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -24,7 +25,7 @@ def parse_args(argv=None):
     p.add_argument("--tasks", nargs="+", default=list(TABLE1_TASKS),
                    help="Table 1 task names (hopper-medium-replay, sweep-into, ...), hopper/walker2d, or antmaze-*")
     p.add_argument("--out", default=None, help="cache dir (default $PREFMMT_DATA or ~/.cache/prefmmt_jax)")
-    p.add_argument("--mjx-impl", choices=["jax", "warp"], default="jax",
+    p.add_argument("--mjx-impl", choices=MJX_IMPLS, default="jax",
                    help="MJX backend of the hopper / walker2d data (warp: needs warp-lang; faster on a GPU)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--no-compile-cache", action="store_true",
