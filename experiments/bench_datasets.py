@@ -129,15 +129,9 @@ def main(argv=None):
     root = os.path.join(out, preset_name)
     calls_path = os.path.join(root, "bench_calls.json")
 
-    def stop(signum, frame):   # `timeout` sends SIGTERM: log this call, then exit (SAC resumes)
-        raise SystemExit(f"stopped by signal {signum}")
+    wall, start = time.time(), time.perf_counter()
 
-    signal.signal(signal.SIGTERM, stop)
-    wall, start, finished = time.time(), time.perf_counter(), False
-    try:
-        api.build(preset_name, tasks, out, progress=True, mjx_impl=args.mjx_impl)
-        finished = True
-    finally:
+    def log_call(finished):
         os.makedirs(root, exist_ok=True)
         calls = _calls_log(calls_path, {"started": wall, "seconds": round(time.perf_counter() - start, 1),
                                         "tasks": tasks, "mjx_impl": args.mjx_impl, "finished": finished})
@@ -145,6 +139,23 @@ def main(argv=None):
               f"{sum(c['seconds'] for c in calls):.0f}s in all", flush=True)
         curves = sac_curves(root)
         print(json.dumps({"sac": curves}), flush=True)
+        return calls, curves
+
+    def stop(signum, frame):
+        # `timeout` sends SIGTERM: log this call, then leave at once. Raising instead would unwind
+        # through whatever C frame is running; inside a Warp FFI callback that crashed the process
+        # before the log was written (session 9). SAC resumes from its last checkpoint's file.
+        log_call(False)
+        os._exit(128 + signum)
+
+    signal.signal(signal.SIGTERM, stop)
+    calls, curves = None, None
+    try:
+        api.build(preset_name, tasks, out, progress=True, mjx_impl=args.mjx_impl)
+        calls, curves = log_call(True)
+    finally:
+        if calls is None:   # the build raised: still log the call
+            calls, curves = log_call(False)
     manifest = Manifest(root)
     pieces = {k: v.get("info", {}).get("seconds") for k, v in manifest.pieces.items()}
     for name, secs in pieces.items():

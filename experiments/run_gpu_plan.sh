@@ -9,7 +9,7 @@
 # (the full preset's low-level SAC), antmaze_solver (solver / integrator levers), rt_prefmmt,
 # rt_prefmmt_rbg, rt_floor (PrefMMT's matmuls alone: the step's floor), rt_pt (group: reward),
 # iql (tree vs flat Adam, bf16, vmapped), mjx_hopper, mjx_hopper_warp (MJX's Warp backend),
-# mjx_latency (hopper at the SAC / collector batches 16 and 100, JAX vs Warp), mjx_walker2d
+# mjx_latency (hopper at SAC's batch of 16 lanes on Warp, against the naive JAX step), mjx_walker2d
 # (group: mjx), mjx_walker2d_warp, antmaze_large, antmaze_medium_full (group: antmaze, 4096 envs),
 # sac_hopper (SAC to expert), sac_hopper_warp (the same on Warp), datasets (full preset build),
 # datasets_hopper / datasets_walker2d / datasets_metaworld (the same build in parts; rerun to resume),
@@ -80,8 +80,8 @@ for step in $(for s in "$@"; do expand "$s"; done); do
       --batch-sizes 65536 --presets it4_floor default --plan full --impl warp jax --max-seconds 300 ;;
     mjx_walker2d_warp) wheels; warp_install && run $step 200 python experiments/bench_mjx_envs.py --envs walker2d \
       --batch-sizes 65536 --presets xml --plan full --impl warp --max-seconds 190 ;;
-    mjx_latency) wheels; warp_install && run $step 330 python experiments/bench_mjx_envs.py --envs hopper \
-      --batch-sizes 16 100 --presets default --plan full --impl jax warp --max-seconds 320 ;;
+    mjx_latency) wheels; warp_install && run $step ${LATENCY_LIMIT:-200} python experiments/bench_mjx_envs.py \
+      --envs hopper --batch-sizes 16 --presets xml --plan full --impl warp --max-seconds 190 ;;
     mjx_walker2d) wheels; run $step 330 python experiments/bench_mjx_envs.py --envs walker2d --batch-sizes 65536 \
       --presets default --plan full --max-seconds 320 ;;
     line_search) wheels; run $step 330 python experiments/bench_line_search.py --envs ant_floor antmaze \

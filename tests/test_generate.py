@@ -316,3 +316,78 @@ def test_warp_backend_is_part_of_the_recipe(hopper_build, monkeypatch, tmp_path)
     assert attrs["mjx_impl"] == "warp"
     with pytest.raises(PrefMMTInputError, match="mjx_impl"):
         api.build("test", ["hopper-medium-replay"], tmp_path, progress=False, mjx_impl="cuda")
+
+
+def _records(returns):
+    from prefmmt_jax.rl.sac import CheckpointRecord
+    return [CheckpointRecord(index=i, env_steps=10 * (i + 1), transitions=40 * (i + 1), updates=i,
+                             eval_return=float(r), eval_returns=[float(r)], path=None)
+            for i, r in enumerate(returns)]
+
+
+def test_expert_and_medium_checkpoint_rules():
+    """"final" is D4RL's rule read literally; "best" takes the highest eval return (the latest of
+    equals), and medium is then picked among the checkpoints before the expert only."""
+    recs = _records([100, 900, 3000, 1200, 3000, 800])
+    assert locomotion.choose_expert(recs, "final").index == 5
+    best = locomotion.choose_expert(recs, "best")
+    assert best.index == 4
+    assert locomotion.choose_medium(recs, 1 / 3, best).index == 1          # 900 is closest to 1000
+    assert locomotion.choose_medium(recs, 1 / 3, recs[-1]).index == 0      # 100 is closest to 267
+    with pytest.raises(PrefMMTInputError, match="no checkpoint before the expert"):
+        locomotion.choose_medium(_records([3000, 100]), 1 / 3, locomotion.choose_expert(_records([3000, 100]), "best"))
+    with pytest.raises(PrefMMTInputError, match="expert_checkpoint"):
+        locomotion.choose_expert(recs, "median")
+
+
+def test_expert_rule_enters_the_recipe_only_when_not_final():
+    """Caches built before the rule existed (all "final") keep their hashes; the full preset's
+    "best" is part of its recipe; an unknown rule is refused when the preset is made."""
+    import dataclasses
+    from prefmmt_jax.generate.presets import _jsonable, recipe_hash
+    assert "expert_checkpoint" not in _jsonable(LOCO)
+    assert get_preset("tiny").locomotion.expert_checkpoint == "final"
+    assert _jsonable(get_preset("full").locomotion)["expert_checkpoint"] == "best"
+    best = dataclasses.replace(LOCO, expert_checkpoint="best")
+    assert recipe_hash("sac", "hopper", "test", best, 0) != recipe_hash("sac", "hopper", "test", LOCO, 0)
+    with pytest.raises(PrefMMTInputError, match="expert_checkpoint"):
+        dataclasses.replace(LOCO, expert_checkpoint="last")
+
+
+def test_best_expert_rule_builds_from_the_best_checkpoint(monkeypatch, tmp_path):
+    """With expert_checkpoint="best" the expert data, the references and medium-replay's attrs all
+    name the best-evaluated checkpoint, and medium is an earlier one. The evaluator is scripted so
+    that the best checkpoint (1) is neither the first nor the final one (3)."""
+    import dataclasses
+    from prefmmt_jax.generate import presets
+    from prefmmt_jax.rl import sac
+    best_preset = dataclasses.replace(PRESET, locomotion=dataclasses.replace(
+        LOCO, expert_checkpoint="best", checkpoint_every=1))
+    monkeypatch.setitem(presets.PRESETS, "test", best_preset)
+    real_make_evaluator = sac.make_evaluator
+
+    def scripted_evaluator(env, config, n_episodes, key, **kwargs):
+        evaluate = real_make_evaluator(env, config, n_episodes, key, **kwargs)
+        script = iter([5.0, 40.0, 20.0, 10.0])
+
+        def scripted(params):
+            evaluate(params)
+            return np.full(n_episodes, next(script), np.float32)
+        return scripted
+
+    monkeypatch.setattr(sac, "make_evaluator", scripted_evaluator)
+    api.build("test", ["hopper-medium-expert"], tmp_path, progress=False, env_factory=ENV_FACTORY)
+    root = os.path.join(tmp_path, "test")
+    with open(os.path.join(root, "sac", "hopper", "checkpoints.json")) as handle:
+        summary = json.load(handle)
+    returns = [c["eval_return"] for c in summary["checkpoints"]]
+    assert returns == [5.0, 40.0, 20.0, 10.0]
+    expert = 1
+    assert summary["expert_index"] == expert and summary["expert_rule"] == "best"
+    assert summary["medium_index"] == 0        # the only checkpoint before the expert
+    exp = load_d4rl_hdf5(locomotion.dataset_path(root, "hopper", "expert"))["attrs"]
+    assert exp["checkpoint"] == expert and np.isclose(exp["checkpoint_eval_return"], returns[expert])
+    mr = load_d4rl_hdf5(locomotion.dataset_path(root, "hopper", "medium-replay"))["attrs"]
+    assert mr["expert_checkpoint"] == expert and np.isclose(mr["expert_eval_return"], returns[expert])
+    refs = json.load(open(os.path.join(root, "references", "hopper.json")))
+    assert refs["expert_checkpoint"] == expert and "best" in refs["note"]

@@ -2,9 +2,11 @@
 
 Recipe (D4RL ``scripts/generation/mujoco``, see d4rl_facts §4):
   * train SAC, checkpointing and evaluating (deterministic, ``eval_episodes``) along the way;
-  * ``expert``        = the final SAC policy, ``expert_transitions`` steps of SAMPLED actions;
-  * ``medium``        = the checkpoint whose eval return is closest to 1/3 of the final one,
-                        ``medium_transitions`` sampled steps;
+  * ``expert``        = the final SAC policy (``expert_checkpoint="final"``) or the best-evaluated
+                        one (``"best"``, the full preset: long SAC runs on hopper oscillate),
+                        ``expert_transitions`` steps of SAMPLED actions;
+  * ``medium``        = the checkpoint before the expert whose eval return is closest to 1/3 of
+                        the expert's, ``medium_transitions`` sampled steps;
   * ``medium-replay`` = SAC's replay buffer up to the medium checkpoint;
   * ``medium-expert`` = medium (cut at its last terminal/timeout) + expert, capped at
                         ``medium_expert_max`` rows (D4RL's ``stitch_dataset.py``).
@@ -150,13 +152,29 @@ def stitch(first: Dict[str, np.ndarray], second: Dict[str, np.ndarray], max_rows
     return out
 
 
-def choose_medium(records: List[sac.CheckpointRecord], fraction: float) -> sac.CheckpointRecord:
-    """The checkpoint (final excluded) whose eval return is closest to ``fraction`` x the final one."""
-    if len(records) < 2:
-        raise PrefMMTInputError("need at least 2 checkpoints to pick a medium one", field="checkpoints",
-                                expected=">= 2 (n_chunks / checkpoint_every)")
-    target = fraction * records[-1].eval_return
-    return min(records[:-1], key=lambda r: abs(r.eval_return - target))
+def choose_expert(records: List[sac.CheckpointRecord], rule: str) -> sac.CheckpointRecord:
+    """The expert checkpoint: the final one, or the best-evaluated one (the latest of equals)."""
+    if not records:
+        raise PrefMMTInputError("SAC left no checkpoints", field="checkpoints", expected=">= 2")
+    if rule == "final":
+        return records[-1]
+    if rule == "best":
+        return max(reversed(records), key=lambda r: r.eval_return)
+    raise PrefMMTInputError(f"unknown expert checkpoint rule {rule!r}", field="expert_checkpoint",
+                            expected="'final' or 'best'")
+
+
+def choose_medium(records: List[sac.CheckpointRecord], fraction: float,
+                  expert: sac.CheckpointRecord) -> sac.CheckpointRecord:
+    """The checkpoint before ``expert`` whose eval return is closest to ``fraction`` x the expert's."""
+    earlier = [r for r in records if r.index < expert.index]
+    if not earlier:
+        raise PrefMMTInputError(
+            f"no checkpoint before the expert one (index {expert.index}) to pick a medium policy from",
+            field="checkpoints", expected=">= 2 checkpoints, the expert not the first (did SAC learn? "
+                                          f"eval returns: {[round(r.eval_return, 1) for r in records]})")
+    target = fraction * expert.eval_return
+    return min(earlier, key=lambda r: abs(r.eval_return - target))
 
 
 def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str, manifest, seed: int,
@@ -204,22 +222,25 @@ def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str,
             e, cfg, preset.sac_hparams, sac_key, preset.n_chunks, preset.checkpoint_every,
             checkpoint_dir=ckdir, evaluate=evaluate, progress=progress, desc=f"SAC {task}",
             env_state=start, resume_path=resume_path)
-        medium = choose_medium(records, preset.medium_fraction)
+        expert = choose_expert(records, preset.expert_checkpoint)
+        medium = choose_medium(records, preset.medium_fraction, expert)
         rows = sac.export_buffer(state.buffer, rows=medium.env_steps)
         attrs = base_attrs(task, "medium-replay", preset_name, seed,
                            f"SAC replay buffer up to checkpoint {medium.index}", "replay buffer up to the medium checkpoint",
                            mjx_impl)
         attrs.update(medium_checkpoint=medium.index, medium_eval_return=medium.eval_return,
-                     expert_eval_return=records[-1].eval_return, quality_note=preset.policy_quality_note)
+                     expert_checkpoint=expert.index, expert_eval_return=expert.eval_return,
+                     quality_note=preset.policy_quality_note)
         write_d4rl_hdf5(mr_path, to_d4rl(rows), attrs)
         summary = {"task": task, "checkpoints": [dataclasses.asdict(r) for r in records],
-                   "medium_index": medium.index, "expert_index": records[-1].index,
+                   "medium_index": medium.index, "expert_index": expert.index,
+                   "expert_rule": preset.expert_checkpoint,
                    "sac_config": cfg.to_dict(), "final_metrics": history[-1]}
         for r in summary["checkpoints"]:
             r["path"] = os.path.relpath(r["path"], root) if r["path"] else None
         atomic_write_bytes(summary_path, json.dumps(summary, indent=1).encode())
         return {"medium_index": medium.index, "medium_eval_return": medium.eval_return,
-                "expert_eval_return": records[-1].eval_return,
+                "expert_index": expert.index, "expert_eval_return": expert.eval_return,
                 "sac_train_seconds": records[-1].train_seconds}
 
     # A killed build resumes SAC after its last checkpoint (the recipe hash names the file, so a
@@ -243,7 +264,7 @@ def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str,
         def build():
             rows = collect(task, preset, get_env(), actor_of(index), n, rkey, sac.MODE_SAMPLE)
             attrs = base_attrs(task, kind, preset_name, seed, f"SAC checkpoint {index} (sampled actions)",
-                               f"{kind}: rollouts of the {'final' if kind == 'expert' else 'medium'} policy",
+                               f"{kind}: rollouts of the {kind} policy",
                                mjx_impl)
             rets = episode_returns(rows)
             attrs.update(checkpoint=index, checkpoint_eval_return=ckpts[index]["eval_return"],
@@ -289,8 +310,9 @@ def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str,
         entry = {"random": out["random"], "expert": out["expert"], "n_episodes": n_ep,
                  "preset": preset_name, "episode_length": preset.episode_length,
                  "mjx_impl": mjx_impl,
-                 "note": ("random = uniform actions; expert = final SAC checkpoint, deterministic; "
-                          f"measured in our MJX env. {preset.policy_quality_note}")}
+                 "expert_checkpoint": summary["expert_index"],
+                 "note": (f"random = uniform actions; expert = the {preset.expert_checkpoint} SAC checkpoint, "
+                          f"deterministic; measured in our MJX env. {preset.policy_quality_note}")}
         if entry["expert"] <= entry["random"]:
             entry["note"] += " WARNING: expert did not beat random in this preset"
         atomic_write_bytes(ref_path, json.dumps(entry, indent=1).encode())

@@ -21,6 +21,7 @@ from prefmmt_jax.rl.sac import SACConfig, SACHparams
 LOCOMOTION_QUERY_LEN = 100   # PT's D4RL query length
 METAWORLD_QUERY_LEN = 50     # see docs: 500-step episodes with static tails after success
 RECIPE_VERSION = "1"
+EXPERT_CHECKPOINTS = ("final", "best")   # LocomotionPreset.expert_checkpoint
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,12 +36,22 @@ class LocomotionPreset:
     expert_transitions: int       # D4RL: 1M
     medium_expert_max: int        # D4RL stitch cap: 2M
     episode_length: int = 1000    # D4RL's time limit (kept in every preset)
-    medium_fraction: float = 1.0 / 3.0   # medium = checkpoint closest to this x final eval return
+    medium_fraction: float = 1.0 / 3.0   # medium = checkpoint closest to this x the expert's eval return
+    # which checkpoint is the expert: "final" (D4RL's "fully trained" policy, read literally) or
+    # "best" (highest eval return). Full-length SAC on hopper oscillates (session 9, H100: final
+    # 1270 against a best of 3262), so the full preset takes the best one. Left out of the recipe
+    # hash at its default, so caches made before the field existed stay valid.
+    expert_checkpoint: str = dataclasses.field(default="final", metadata={"recipe_omit_default": True})
     reference_episodes: int = 10
     # steps per compiled rollout call: collection calls it until it has its rows, evaluations until
     # every lane has ended an episode (a policy that falls at step 200 costs 2 calls, not 10)
     rollout_chunk_steps: int = 100
     policy_quality_note: str = ""
+
+    def __post_init__(self):
+        if self.expert_checkpoint not in EXPERT_CHECKPOINTS:
+            raise PrefMMTInputError(f"unknown expert checkpoint rule {self.expert_checkpoint!r}",
+                                    field="expert_checkpoint", expected=f"one of {EXPERT_CHECKPOINTS}")
 
     @property
     def rollout_call_steps(self) -> int:
@@ -90,8 +101,9 @@ PRESETS: Dict[str, Preset] = {
             sac=_sac_full(), sac_hparams=SACHparams(), n_chunks=125, checkpoint_every=5,
             eval_episodes=10, rollout_envs=100, medium_transitions=1_000_000,
             expert_transitions=1_000_000, medium_expert_max=2_000_000, reference_episodes=100,
-            policy_quality_note="expert = SAC after 1M transitions; medium = checkpoint closest to "
-                                "1/3 of its eval return (D4RL's recipe)"),
+            expert_checkpoint="best",
+            policy_quality_note="expert = the best-evaluated SAC checkpoint of 1M transitions; medium = "
+                                "the earlier checkpoint closest to 1/3 of its eval return (D4RL's recipe)"),
         metaworld=MetaWorldPreset(episodes_per_level=200, n_envs=20, reference_episodes=50),
         labels=LabelPreset(n_pairs=1000),
     ),
@@ -138,7 +150,8 @@ def get_preset(name: str) -> Preset:
 
 def _jsonable(obj: Any) -> Any:
     if dataclasses.is_dataclass(obj):
-        return {f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        return {f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)
+                if not (f.metadata.get("recipe_omit_default") and getattr(obj, f.name) == f.default)}
     if isinstance(obj, (list, tuple)):
         return [_jsonable(v) for v in obj]
     if isinstance(obj, dict):
