@@ -189,13 +189,22 @@ def test_metaworld_tiny_task_has_successes_and_failures(tmp_path, capsys):
     res = api.ensure_task_data("drawer-open", "test", tmp_path, progress=False)   # found, not rebuilt
     assert Manifest(res["root"]).pieces["drawer-open/dataset"]["finished"] == stamp
     data = load_d4rl_hdf5(res["hdf5"], obs_dim=39, act_dim=4)
-    n_eps = (len(PRESET.metaworld.noise_levels) + 1) * PRESET.metaworld.episodes_per_level
+    mw = PRESET.metaworld
+    assert mw.include_cross_task
+    n_eps = (len(mw.noise_levels) + 2) * mw.episodes_per_level    # + random + cross-task
     assert data["rewards"].shape[0] == n_eps * 500
     assert data["timeouts"].sum() == n_eps and not data["terminals"].any()
     success = data["infos/success"].reshape(n_eps, 500).max(axis=1)
     noise = data["infos/noise"].reshape(n_eps, 500)[:, 0]
     assert success[noise >= 0].max() == 1.0      # the (lightly noisy) scripted expert succeeds
-    assert success[noise < 0].max() == 0.0       # the random policy does not
+    assert success[noise == -1].max() == 0.0     # the random policy does not
+    # cross-task: the other tasks' scripted policies, the lowest noise level, in turn per batch
+    assert (noise == -2).sum() == mw.episodes_per_level
+    stats = data["attrs"]["level_stats"]
+    cross = (json.loads(stats) if isinstance(stats, str) else stats)["cross_task"]
+    assert cross["noise"] == min(mw.noise_levels) and sum(cross["policies"].values()) == mw.episodes_per_level
+    assert set(cross["policies"]) <= {"sweep-into", "button-press", "window-close"}
+    assert data["attrs"]["include_cross_task"] in (True, 1)
     assert np.abs(data["observations"][:, 36:39]).sum() > 0    # goal visible
     report = validate_episodes(data, max_episode_steps=500, strict=True)
     assert report["n_episodes"] == n_eps

@@ -3,11 +3,14 @@
 Behaviour (IPL's idea, metaworld_facts §4): metaworld's scripted expert policies
 (``metaworld.policies``) with Gaussian action noise of std sigma for each sigma in
 ``noise_levels`` (default 0.1, 0.3, 0.5, 1.0), plus a uniform-random policy, each for
-``episodes_per_level`` episodes; actions clipped to [-1, 1] and stored as executed. The env is
+``episodes_per_level`` episodes; with ``include_cross_task`` also IPL's cross-env episodes (the
+scripted policy of one of the other three tasks, at the lowest noise level, in this task's env);
+actions clipped to [-1, 1] and stored as executed. The env is
 ``prefmmt_jax.envs.metaworld`` (v3, goal visible, random object/goal per reset, 500 steps), the
 same one evaluation uses. Episodes never terminate (``terminals`` all False); the 500th step is a
-``timeout``. Kept per step: ``infos/success`` (0/1), ``infos/noise`` (sigma; -1 = random policy),
-``infos/episode`` (episode id). Attrs record the per-level success rates.
+``timeout``. Kept per step: ``infos/success`` (0/1), ``infos/noise`` (sigma; -1 = random policy,
+-2 = cross-task), ``infos/episode`` (episode id). Attrs record the per-level success rates (and,
+for cross-task, which task's policy ran how many episodes).
 """
 from __future__ import annotations
 
@@ -25,6 +28,7 @@ from prefmmt_jax.generate.presets import MetaWorldPreset
 
 TASKS = ("sweep-into", "drawer-open", "button-press", "window-close")
 RANDOM_LEVEL = -1.0
+CROSS_TASK_LEVEL = -2.0
 
 
 def dataset_path(root: str, task: str) -> str:
@@ -64,8 +68,12 @@ def collect_task(task: str, preset: MetaWorldPreset, seed: int, progress: bool =
     if preset.episode_length > 500:
         raise PrefMMTInputError(f"episode_length {preset.episode_length}", field="episode_length",
                                 expected="<= 500 (MetaWorld's max_path_length)")
-    levels = [float(s) for s in preset.noise_levels] + ([RANDOM_LEVEL] if preset.include_random else [])
+    levels = ([float(s) for s in preset.noise_levels] + ([RANDOM_LEVEL] if preset.include_random else [])
+              + ([CROSS_TASK_LEVEL] if preset.include_cross_task else []))
     expert = scripted_policy(task)
+    others = [t for t in TASKS if t != task]
+    other_experts = {t: scripted_policy(t) for t in others} if preset.include_cross_task else {}
+    cross_sigma = min((float(s) for s in preset.noise_levels), default=0.0)
     rng = np.random.default_rng(seed)
     parts: List[Dict] = []
     stats: Dict[str, Dict] = {}
@@ -74,13 +82,20 @@ def collect_task(task: str, preset: MetaWorldPreset, seed: int, progress: bool =
     bar = tqdm(total=len(levels) * n_batches, desc=f"MetaWorld {task}", disable=not progress, leave=False)
     with MetaWorldBatch(task, preset.n_envs, seed=seed) as batch:
         for li, level in enumerate(levels):
-            succ, rets = [], []
+            succ, rets, sources = [], [], {}
             for b in range(n_batches):
-                policy = (random_policy(preset.n_envs, rng) if level == RANDOM_LEVEL
-                          else noisy_policy(expert, level, rng))
+                if level == RANDOM_LEVEL:
+                    policy = random_policy(preset.n_envs, rng)
+                elif level == CROSS_TASK_LEVEL:   # the other tasks in turn, one per batch of lanes
+                    source = others[b % len(others)]
+                    policy = noisy_policy(other_experts[source], cross_sigma, rng)
+                else:
+                    policy = noisy_policy(expert, level, rng)
                 roll = batch.rollout(policy, seed=seed * 1000 + li * 100 + b, record=True,
                                      max_steps=preset.episode_length)
                 keep = min(preset.n_envs, preset.episodes_per_level - b * preset.n_envs)
+                if level == CROSS_TASK_LEVEL:
+                    sources[source] = sources.get(source, 0) + keep
                 for name in ("observations", "actions", "rewards", "successes"):
                     setattr(roll, name, getattr(roll, name)[:keep])
                 parts.append(_episodes_to_rows(roll, level, episode))
@@ -88,8 +103,11 @@ def collect_task(task: str, preset: MetaWorldPreset, seed: int, progress: bool =
                 succ += roll.success[:keep].tolist()
                 rets += roll.returns[:keep].tolist()
                 bar.update(1)
-            stats["random" if level == RANDOM_LEVEL else f"noise_{level:g}"] = {
-                "success_rate": float(np.mean(succ)), "mean_return": float(np.mean(rets)), "episodes": len(succ)}
+            name = {RANDOM_LEVEL: "random", CROSS_TASK_LEVEL: "cross_task"}.get(level, f"noise_{level:g}")
+            stats[name] = {"success_rate": float(np.mean(succ)), "mean_return": float(np.mean(rets)),
+                           "episodes": len(succ)}
+            if level == CROSS_TASK_LEVEL:
+                stats[name].update(policies=sources, noise=cross_sigma)
     bar.close()
     rows = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return rows, stats
@@ -101,9 +119,13 @@ def build_task(task: str, preset: MetaWorldPreset, preset_name: str, root: str, 
     if task not in TASKS:
         raise PrefMMTInputError(f"unknown MetaWorld task {task!r}", field="task", expected=f"one of {TASKS}")
     rows, stats = collect_task(task, preset, seed, progress)
-    attrs = {"env": task, "task": task, "policy": "metaworld scripted expert + Gaussian action noise; uniform random",
-             "recipe": "IPL-style noisy scripted rollouts (noise levels x episodes) + random episodes",
+    attrs = {"env": task, "task": task,
+             "policy": "metaworld scripted expert + Gaussian action noise; uniform random"
+                       + ("; other tasks' scripted policies (cross-task)" if preset.include_cross_task else ""),
+             "recipe": "IPL-style noisy scripted rollouts (noise levels x episodes) + random episodes"
+                       + (" + cross-task episodes" if preset.include_cross_task else ""),
              "noise_levels": [float(s) for s in preset.noise_levels], "include_random": preset.include_random,
+             "include_cross_task": preset.include_cross_task,
              "episodes_per_level": preset.episodes_per_level, "max_episode_steps": preset.episode_length,
              "preset": preset_name, "version": __version__, "seed": int(seed), "synthetic": True,
              "goal_visible": True, "metaworld_version": "v3", "level_stats": stats}

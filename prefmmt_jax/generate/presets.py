@@ -64,6 +64,11 @@ class MetaWorldPreset:
     noise_levels: Tuple[float, ...] = (0.1, 0.3, 0.5, 1.0)
     episodes_per_level: int = 4       # per noise level; the uniform-random policy gets the same
     include_random: bool = True
+    # IPL's cross-env episodes: another of the four tasks' scripted policy (lowest noise level) run
+    # in this task's env. Purposeful but off-task: success is rare, progress partial, which noise
+    # alone does not give (the scripted policies still succeed at sigma = 1). Left out of the recipe
+    # hash when off, so caches made before it existed stay valid.
+    include_cross_task: bool = dataclasses.field(default=False, metadata={"recipe_omit_default": True})
     n_envs: int = 4                   # episodes stepped side by side
     episode_length: int = 500
     reference_episodes: int = 4
@@ -104,7 +109,8 @@ PRESETS: Dict[str, Preset] = {
             expert_checkpoint="best",
             policy_quality_note="expert = the best-evaluated SAC checkpoint of 1M transitions; medium = "
                                 "the earlier checkpoint closest to 1/3 of its eval return (D4RL's recipe)"),
-        metaworld=MetaWorldPreset(episodes_per_level=200, n_envs=20, reference_episodes=50),
+        metaworld=MetaWorldPreset(episodes_per_level=200, n_envs=20, reference_episodes=50,
+                                  include_cross_task=True),
         labels=LabelPreset(n_pairs=1000),
     ),
     "tiny": Preset(
@@ -136,7 +142,7 @@ PRESETS: Dict[str, Preset] = {
             episode_length=400, reference_episodes=4,
             policy_quality_note="test preset: a few hundred SAC steps; only checks the plumbing"),
         metaworld=MetaWorldPreset(noise_levels=(0.1,), episodes_per_level=2, n_envs=2,
-                                  episode_length=500, reference_episodes=2),
+                                  episode_length=500, reference_episodes=2, include_cross_task=True),
         labels=LabelPreset(n_pairs=40, num_query_options=(10, 20, 40), locomotion_query_len=20),
     ),
 }
