@@ -32,7 +32,7 @@ from prefmmt_jax import __version__
 from prefmmt_jax.data.atomic import atomic_write_bytes
 from prefmmt_jax.data.d4rl import load_d4rl_hdf5, write_d4rl_hdf5
 from prefmmt_jax.errors import PrefMMTInputError
-from prefmmt_jax.generate.presets import LocomotionPreset, recipe_hash
+from prefmmt_jax.generate.presets import EXPERT_CHECKPOINTS, LocomotionPreset, recipe_hash
 from prefmmt_jax.rl import sac
 
 TASKS = ("hopper", "walker2d")
@@ -161,7 +161,7 @@ def choose_expert(records: List[sac.CheckpointRecord], rule: str) -> sac.Checkpo
     if rule == "best":
         return max(reversed(records), key=lambda r: r.eval_return)
     raise PrefMMTInputError(f"unknown expert checkpoint rule {rule!r}", field="expert_checkpoint",
-                            expected="'final' or 'best'")
+                            expected=f"one of {EXPERT_CHECKPOINTS}")
 
 
 def choose_medium(records: List[sac.CheckpointRecord], fraction: float,

@@ -39,7 +39,7 @@ class LocomotionPreset:
     medium_fraction: float = 1.0 / 3.0   # medium = checkpoint closest to this x the expert's eval return
     # which checkpoint is the expert: "final" (D4RL's "fully trained" policy, read literally) or
     # "best" (highest eval return). Full-length SAC on hopper oscillates (session 9, H100: final
-    # 1270 against a best of 3262), so the full preset takes the best one. Left out of the recipe
+    # 1271 against a best of 3263), so the full preset takes the best one. Left out of the recipe
     # hash at its default, so caches made before the field existed stay valid.
     expert_checkpoint: str = dataclasses.field(default="final", metadata={"recipe_omit_default": True})
     reference_episodes: int = 10
