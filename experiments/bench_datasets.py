@@ -119,11 +119,13 @@ def main(argv=None):
     preset = get_preset(preset_name)
     tasks = args.tasks or (["hopper-medium-replay", "drawer-open"] if args.quick else list(api.TABLE1_TASKS))
     ratio = {}
-    if not args.skip_throughput:
-        fused, base = rollout_throughput("hopper", preset, 100 if args.quick else 1000, args.mjx_impl)
-        print(f"rollout hopper x{preset.locomotion.rollout_envs} lanes: fused {fused:.0f} env-steps/s vs "
+    # the collector of the build's first locomotion task (a walker2d call measures walker2d's)
+    loco = [base for domain, base, _ in map(api.parse_task, tasks) if domain == "locomotion"]
+    if not args.skip_throughput and loco:
+        fused, base = rollout_throughput(loco[0], preset, 100 if args.quick else 1000, args.mjx_impl)
+        print(f"rollout {loco[0]} x{preset.locomotion.rollout_envs} lanes: fused {fused:.0f} env-steps/s vs "
               f"per-step {base:.0f} -> x{fused / base:.2f}", flush=True)
-        ratio = {"rollout_fused_env_steps_per_s": round(fused, 1),
+        ratio = {"rollout_task": loco[0], "rollout_fused_env_steps_per_s": round(fused, 1),
                  "rollout_baseline_env_steps_per_s": round(base, 1), "rollout_speedup": round(fused / base, 3)}
     out = args.out or tempfile.mkdtemp(prefix="prefmmt_bench_datasets_")
     root = os.path.join(out, preset_name)
