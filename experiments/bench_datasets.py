@@ -151,13 +151,12 @@ def main(argv=None):
         os._exit(128 + signum)
 
     signal.signal(signal.SIGTERM, stop)
-    calls, curves = None, None
     try:
         api.build(preset_name, tasks, out, progress=True, mjx_impl=args.mjx_impl)
-        calls, curves = log_call(True)
-    finally:
-        if calls is None:   # the build raised: still log the call
-            calls, curves = log_call(False)
+    except BaseException:   # the build raised: still log the call
+        log_call(False)
+        raise
+    calls, curves = log_call(True)
     manifest = Manifest(root)
     pieces = {k: v.get("info", {}).get("seconds") for k, v in manifest.pieces.items()}
     for name, secs in pieces.items():

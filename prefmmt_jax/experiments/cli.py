@@ -35,9 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iql_updates", type=int, default=None)
     p.add_argument("--reward_epochs", type=int, default=None)
     p.add_argument("--seq_len", type=int, default=None, help="relabel window length (PT default 25)")
-    p.add_argument("--iql_compute_dtype", choices=["float32", "bfloat16"], default=None,
+    p.add_argument("--iql_compute_dtype", choices=tcfg.IQL_DTYPES, default=None,
                    help="IQL's dense layers (bfloat16: faster on a GPU, other numbers)")
-    p.add_argument("--iql_adam_moments", choices=["float32", "bfloat16"], default=None,
+    p.add_argument("--iql_adam_moments", choices=tcfg.IQL_DTYPES, default=None,
                    help="IQL's Adam moments (bfloat16: stochastic rounding, faster when vmapped)")
     p.add_argument("--render_only", action="store_true", help="only rebuild tables/plots from the records")
     p.add_argument("--no_progress", action="store_true")

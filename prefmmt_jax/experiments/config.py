@@ -14,6 +14,9 @@ from dataclasses import dataclass
 from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.experiments.paper_table1 import METHODS as PAPER_METHODS
 
+# the values of iql_compute_dtype / iql_adam_moments (rl.iql checks them again; this module stays jax-free)
+IQL_DTYPES = ("float32", "bfloat16")
+
 METHODS: tuple[str, ...] = PAPER_METHODS     # column order of the paper
 ORACLE = "IQL"                               # IQL on the task reward; excluded from "best"
 POLICY_METHODS = ("CPL",)                    # learn the policy straight from preferences
@@ -151,9 +154,9 @@ class Table1Config:
             raise PrefMMTInputError(f"query_len must be >= 1, got {self.query_len}", field="query_len",
                                     expected="a positive integer or None (the labels' length)")
         for knob in ("iql_compute_dtype", "iql_adam_moments"):
-            if getattr(self, knob) not in ("float32", "bfloat16"):
-                raise PrefMMTInputError(f"{knob} must be float32 or bfloat16, got {getattr(self, knob)!r}",
-                                        field=knob, expected="float32 | bfloat16")
+            if getattr(self, knob) not in IQL_DTYPES:
+                raise PrefMMTInputError(f"{knob} must be one of {IQL_DTYPES}, got {getattr(self, knob)!r}",
+                                        field=knob, expected=" | ".join(IQL_DTYPES))
         for name in ("num_query", "seq_len", "reward_epochs", "iql_updates",
                      "iql_batch_size", "iql_chunk", "cpl_updates", "reward_batch_size"):
             if getattr(self, name) < 1:
