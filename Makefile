@@ -17,7 +17,7 @@ test:
 
 # Table 1 of the paper. QUICK=1: the small CPU preset on the embedded default data.
 reproduce-table1:
-	$(PYTHON) -m prefmmt_jax.experiments.cli $(if $(filter 1,$(QUICK)),--quick) \
+	$(PYTHON) -m prefmmt_jax.table1.cli $(if $(filter 1,$(QUICK)),--quick) \
 	  $(if $(SEEDS),--seeds $(SEEDS)) $(if $(TASKS),--tasks $(TASKS)) $(if $(METHODS),--methods $(METHODS)) \
 	  $(if $(D4RL_DIR),--d4rl_dir $(D4RL_DIR)) $(if $(LABELS_DIR),--labels_dir $(LABELS_DIR) --trust_pickle)
 

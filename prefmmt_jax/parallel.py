@@ -35,9 +35,9 @@ devices; ``shard_runs`` builds the global arrays from each process's (identical)
 see ``is_main_process``).  Example with two hosts of 8 GPUs::
 
     JAX_COORDINATOR_ADDRESS=host0:1234 JAX_NUM_PROCESSES=2 JAX_PROCESS_ID=0 \\
-        python -m prefmmt_jax.experiments.cli            # on host0
+        python -m prefmmt_jax.table1.cli            # on host0
     JAX_COORDINATOR_ADDRESS=host0:1234 JAX_NUM_PROCESSES=2 JAX_PROCESS_ID=1 \\
-        python -m prefmmt_jax.experiments.cli            # on host1
+        python -m prefmmt_jax.table1.cli            # on host1
 """
 from __future__ import annotations
 

@@ -214,7 +214,7 @@ def test_evaluation_rollouts_sharded_over_four_devices_equal_unsharded():
     sys.path.insert(0, "tests")
     from test_sac import PointMass
     from prefmmt_jax.envs import evaluation, registry
-    from prefmmt_jax.experiments.stages import RunEvaluator
+    from prefmmt_jax.table1.stages import RunEvaluator
 
     registry.register("pointmass-sharding", lambda: PointMass(), overwrite=True)
     policy = lambda params, obs: jnp.tanh(obs @ params["w"])

@@ -314,7 +314,7 @@ def test_reward_model_save_load_matches_apply(tmp_path):
 def test_checkpoint_of_another_model_layout_is_rejected_by_leaf_path(tmp_path):
     """A checkpoint whose stored tree is not the one this version builds (an older PrefMMT layout had
     `intra_state` / `intra_action`) fails naming the leaf, and the Table 1 cache treats it as stale."""
-    from prefmmt_jax.experiments.stages import checkpoint_ready
+    from prefmmt_jax.table1.stages import checkpoint_ready
     model_cfg = get_config("PrefMMT", "tiny")
     cfg = default_train_config("PrefMMT", batch_size=4, n_epochs=1, query_len=6, num_query=4)
     state = trainer.init_state_jit(model_cfg, cfg, default_hparams("PrefMMT"), 3, 2, trainer.as_raw_key(0))

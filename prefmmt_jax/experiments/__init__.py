@@ -1,15 +1,17 @@
-"""Table 1 of the PrefMMT paper: declarative sweep config, resumable runner, tables and plots.
+"""Deprecated alias of :mod:`prefmmt_jax.table1` (the Table 1 package's old name).
 
-  config.py        ``Table1Config`` (tasks x methods x seeds, sizes, schedules, data source per task),
-                   presets ``full`` (paper protocol) and ``quick`` (CPU, ~minutes)
-  paper_table1.py  the paper's numbers (mean, std per cell; domain averages)
-  runner.py        ``run_table1(cfg, stages)``: per task, all IQL runs in one vmapped program; one
-                   record per finished run in ``results/table1.jsonl`` (atomic); resumes after a kill
-  stages.py        the real stages (data, reward training, relabel, IQL, CPL, evaluation)
-  records.py       result records and the JSONL store
-  render.py        ``table1.md/.csv/.tex`` (ours beside the paper, domain averages, best marked)
-  plots.py         learning curves per task (PNG)
-  cli.py           ``python -m prefmmt_jax.experiments.cli [--quick] [--seeds] [--tasks] [--methods]``
-
-Submodules are imported on use, so importing this package is cheap.
+``import prefmmt_jax.experiments.X`` keeps working for one release and warns; new code imports
+``prefmmt_jax.table1``. Each submodule name maps to the very module object of the new package.
 """
+import importlib
+import pkgutil
+import sys
+import warnings
+
+from prefmmt_jax import table1 as _table1
+
+warnings.warn("prefmmt_jax.experiments is renamed prefmmt_jax.table1; the old name goes in the "
+              "next release", DeprecationWarning, stacklevel=2)
+
+for _m in pkgutil.iter_modules(_table1.__path__):
+    sys.modules[f"{__name__}.{_m.name}"] = importlib.import_module(f"{_table1.__name__}.{_m.name}")

@@ -6,9 +6,9 @@ import pathlib
 
 import numpy as np
 
-from prefmmt_jax.experiments.config import METHODS, task_spec
+from prefmmt_jax.table1.config import METHODS, task_spec
 from prefmmt_jax.data.atomic import atomic_write_bytes
-from prefmmt_jax.experiments.records import ResultRecord
+from prefmmt_jax.table1.records import ResultRecord
 
 
 def curves(records: list[ResultRecord], task: str) -> dict:

@@ -12,7 +12,7 @@ import os
 from dataclasses import dataclass
 
 from prefmmt_jax.errors import PrefMMTInputError
-from prefmmt_jax.experiments.paper_table1 import METHODS as PAPER_METHODS
+from prefmmt_jax.table1.paper_table1 import METHODS as PAPER_METHODS
 
 # the values of iql_compute_dtype / iql_adam_moments (rl.iql checks them again; this module stays jax-free)
 IQL_DTYPES = ("float32", "bfloat16")

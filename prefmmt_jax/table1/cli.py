@@ -1,4 +1,4 @@
-"""``python -m prefmmt_jax.experiments.cli [--quick] [--seeds 0,1] [--tasks a,b] [--methods X,Y]``
+"""``python -m prefmmt_jax.table1.cli [--quick] [--seeds 0,1] [--tasks a,b] [--methods X,Y]``
 
 Runs (or resumes) Table 1 and writes ``results/table1.{jsonl,md,csv,tex}`` and per-task learning
 curves.  ``--quick`` is the small CPU preset (``make reproduce-table1 QUICK=1``); the default is the
@@ -14,11 +14,11 @@ import os
 import sys
 import time
 
-from prefmmt_jax.experiments import config as tcfg
+from prefmmt_jax.table1 import config as tcfg
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m prefmmt_jax.experiments.cli",
+    p = argparse.ArgumentParser(prog="python -m prefmmt_jax.table1.cli",
                                 description="Reproduce Table 1 of the PrefMMT paper (resumable).")
     p.add_argument("--quick", action="store_true", help="small CPU preset (a few tasks, tiny models)")
     p.add_argument("--seeds", help="comma-separated seeds, e.g. 0,1,2,3,4")
@@ -85,12 +85,12 @@ def main(argv=None) -> int:
     cfg = config_from_args(args)
     if not args.no_compile_cache:
         enable_compile_cache(cfg)
-    from prefmmt_jax.experiments import runner
+    from prefmmt_jax.table1 import runner
     log = print if is_main_process() else (lambda *_: None)
     if args.render_only:
         runner.write_outputs_for(cfg, runner.selected_records(cfg), log=log)
         return 0
-    from prefmmt_jax.experiments.stages import real_stages
+    from prefmmt_jax.table1.stages import real_stages
     t0 = time.time()
     runner.run_table1(cfg, real_stages(), progress=not args.no_progress, log=log)
     log(f"Table 1 ({cfg.preset}) done in {time.time() - t0:.0f} s")

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from prefmmt_jax.errors import PrefMMTInputError
-from prefmmt_jax.experiments import config as tcfg
-from prefmmt_jax.experiments import render
-from prefmmt_jax.experiments.paper_table1 import PAPER_AVERAGES, PAPER_TABLE1
-from prefmmt_jax.experiments.records import ResultStore, RunResult, make_record
-from prefmmt_jax.experiments.runner import Stages, TaskData, checkpoint_dir, run_table1
+from prefmmt_jax.table1 import config as tcfg
+from prefmmt_jax.table1 import render
+from prefmmt_jax.table1.paper_table1 import PAPER_AVERAGES, PAPER_TABLE1
+from prefmmt_jax.table1.records import ResultStore, RunResult, make_record
+from prefmmt_jax.table1.runner import Stages, TaskData, checkpoint_dir, run_table1
 
 
 # ----------------------------------------------------------------------------- stand-in stages
@@ -140,7 +140,7 @@ def test_iql_speed_knobs_reach_iql_and_only_their_records_rerun(tmp_path, monkey
     """`iql_compute_dtype` / `iql_adam_moments`: float32 (the default) leaves the fingerprint as it
     was, so earlier records stay valid; bfloat16 enters it (IQL reruns) and reaches IQLConfig."""
     from types import SimpleNamespace
-    from prefmmt_jax.experiments import cli, stages as real_stages
+    from prefmmt_jax.table1 import cli, stages as real_stages
     from prefmmt_jax.rl import iql
 
     cfg = small_config(tmp_path, tasks=("hopper-medium-replay",), methods=("IQL",), seeds=(0,))
@@ -303,7 +303,7 @@ def test_config_selection_and_sources(monkeypatch):
 
 
 def test_cli_arguments_select_a_sub_table(monkeypatch, tmp_path):
-    from prefmmt_jax.experiments import cli
+    from prefmmt_jax.table1 import cli
     monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "d4rl"))
     args = cli.build_parser().parse_args(["--quick", "--seeds", "0,1", "--tasks", "hopper-medium-replay-v2,drawer-open",
                                           "--methods", "IQL,PrefMMT", "--results_dir", str(tmp_path)])
@@ -351,7 +351,7 @@ def _synthetic_metaworld_task(cfg, spec):
 
 def test_quick_like_run_with_real_components(tmp_path):
     """Real reward training, relabelling, vmapped IQL + CPL and MetaWorld evaluation, at toy sizes."""
-    from prefmmt_jax.experiments import stages as real
+    from prefmmt_jax.table1 import stages as real
 
     cfg = tcfg.Table1Config(
         tasks=("drawer-open",), methods=("IQL", "MR", "PrefMMT", "CPL"), seeds=(0, 1), preset="quick",
@@ -400,10 +400,20 @@ def test_quick_like_run_with_real_components(tmp_path):
 
 
 def test_d4rl_file_names_are_found_and_a_missing_one_is_named(tmp_path):
-    from prefmmt_jax.experiments.stages import d4rl_file
+    from prefmmt_jax.table1.stages import d4rl_file
     (tmp_path / "hopper_medium_replay-v2.hdf5").write_bytes(b"")
     (tmp_path / "Ant_maze_hardest-maze_noisy_multistart_True_multigoal_True_sparse_fixed.hdf5").write_bytes(b"")
     assert d4rl_file(str(tmp_path), "hopper-medium-replay-v2").name == "hopper_medium_replay-v2.hdf5"
     assert d4rl_file(str(tmp_path), "antmaze-large-diverse-v2").name.startswith("Ant_maze_hardest")
     with pytest.raises(PrefMMTInputError, match="walker2d-medium-expert-v2.hdf5"):
         d4rl_file(str(tmp_path), "walker2d-medium-expert-v2")
+
+
+def test_old_package_name_is_a_deprecated_alias():
+    import importlib
+    import sys
+    for name in [n for n in sys.modules if n.startswith("prefmmt_jax.experiments")]:
+        del sys.modules[name]
+    with pytest.warns(DeprecationWarning, match="prefmmt_jax.table1"):
+        old = importlib.import_module("prefmmt_jax.experiments.config")
+    assert old is tcfg

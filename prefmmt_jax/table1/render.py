@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from prefmmt_jax.experiments.config import (DOMAIN_TITLES, DOMAINS, METHODS, ORACLE, task_spec)
-from prefmmt_jax.experiments.paper_table1 import paper_average, paper_cell
-from prefmmt_jax.experiments.records import ResultRecord, atomic_write_text
+from prefmmt_jax.table1.config import (DOMAIN_TITLES, DOMAINS, METHODS, ORACLE, task_spec)
+from prefmmt_jax.table1.paper_table1 import paper_average, paper_cell
+from prefmmt_jax.table1.records import ResultRecord, atomic_write_text
 
 
 @dataclass(frozen=True)

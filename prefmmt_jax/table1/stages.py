@@ -17,9 +17,9 @@ import numpy as np
 
 from prefmmt_jax import parallel as par
 from prefmmt_jax.errors import PrefMMTInputError
-from prefmmt_jax.experiments.config import Table1Config, TaskSpec
-from prefmmt_jax.experiments.records import RunResult
-from prefmmt_jax.experiments.runner import Stages, TaskData
+from prefmmt_jax.table1.config import Table1Config, TaskSpec
+from prefmmt_jax.table1.records import RunResult
+from prefmmt_jax.table1.runner import Stages, TaskData
 
 QUERY_RULE = "last_k"          # PT's loader: the last num_query labels (prefmmt_model.md §2.8)
 GENERATED_TEACHER = "synthetic"  # the non-Markovian "human" stand-in of prefmmt_jax.generate

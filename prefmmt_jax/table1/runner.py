@@ -20,9 +20,9 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from prefmmt_jax.experiments.config import (ORACLE, POLICY_METHODS, REWARD_MODEL_METHODS,
+from prefmmt_jax.table1.config import (ORACLE, POLICY_METHODS, REWARD_MODEL_METHODS,
                                             Table1Config, TaskSpec)
-from prefmmt_jax.experiments.records import ResultRecord, ResultStore, RunResult, make_record
+from prefmmt_jax.table1.records import ResultRecord, ResultStore, RunResult, make_record
 
 
 @dataclass
@@ -213,7 +213,7 @@ def selected_records(cfg: Table1Config, store: ResultStore | None = None) -> lis
 
 
 def write_outputs_for(cfg: Table1Config, records, log=print) -> dict:
-    from prefmmt_jax.experiments import plots, render
+    from prefmmt_jax.table1 import plots, render
     out_dir = pathlib.Path(cfg.results_dir)
     paths = render.write_tables(records, cfg.tasks, cfg.methods, out_dir)
     pngs = plots.plot_all(records, cfg.tasks, out_dir)

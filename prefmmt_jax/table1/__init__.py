@@ -1,0 +1,15 @@
+"""Table 1 of the PrefMMT paper: declarative sweep config, resumable runner, tables and plots.
+
+  config.py        ``Table1Config`` (tasks x methods x seeds, sizes, schedules, data source per task),
+                   presets ``full`` (paper protocol) and ``quick`` (CPU, ~minutes)
+  paper_table1.py  the paper's numbers (mean, std per cell; domain averages)
+  runner.py        ``run_table1(cfg, stages)``: per task, all IQL runs in one vmapped program; one
+                   record per finished run in ``results/table1.jsonl`` (atomic); resumes after a kill
+  stages.py        the real stages (data, reward training, relabel, IQL, CPL, evaluation)
+  records.py       result records and the JSONL store
+  render.py        ``table1.md/.csv/.tex`` (ours beside the paper, domain averages, best marked)
+  plots.py         learning curves per task (PNG)
+  cli.py           ``python -m prefmmt_jax.table1.cli [--quick] [--seeds] [--tasks] [--methods]``
+
+Submodules are imported on use, so importing this package is cheap.
+"""
