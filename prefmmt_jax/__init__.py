@@ -8,6 +8,7 @@ Sub-packages, one job each:
   envs/         MJX hopper / walker2d / antmaze, batched MetaWorld, evaluation
   rl/           IQL, CPL, SAC and PT-style reward relabelling
   generate/     behaviour policies, D4RL-format dataset recipes and preference labels made here
-  experiments/  Table 1: declarative sweep config, resumable runner, tables and plots
+  table1/       Table 1: declarative sweep config, resumable runner, slices, tables and plots
+  provenance.py what produced a result: package version, commit, library versions, device, time
 """
 __version__ = "0.1.0"

@@ -1,0 +1,14 @@
+import re
+
+from prefmmt_jax import __version__
+from prefmmt_jax.provenance import provenance
+
+
+def test_provenance_names_version_libraries_device_and_time():
+    p = provenance()
+    assert p["package_version"] == __version__
+    assert p["libraries"]["jax"] and p["libraries"]["jaxlib"] and p["libraries"]["flax"]
+    assert p["device"].startswith("cpu:")          # the tests run on the CPU backend
+    assert re.match(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\+00:00$", p["timestamp"])
+    # inside this git checkout the commit is a 40-hex sha (maybe marked dirty)
+    assert p["commit"] is None or re.match(r"[0-9a-f]{40}(\+dirty)?$", p["commit"])
