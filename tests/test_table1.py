@@ -298,8 +298,20 @@ def test_config_selection_and_sources(monkeypatch):
     full = tcfg.preset_config("full")
     assert full.iql_updates == 1_000_000 and full.reward_epochs == 10_000 and len(full.tasks) == 12
     assert full.eval_schedule("antmaze-large-play") == tcfg.EvalSchedule(100_000, 100)
-    assert full.eval_schedule("hopper-medium-replay") == tcfg.EvalSchedule(5_000, 10)
+    assert full.eval_schedule("hopper-medium-replay") == tcfg.EvalSchedule(100_000, 10)
     assert full.iql_settings("antmaze-medium-play") == tcfg.IQLSettings(0.9, 10.0)
+
+
+def test_the_paper_protocol_settles_the_choices_that_change_numbers():
+    full = tcfg.preset_config("full")
+    assert full.seq_len == 100                       # the paper's window T, not PT's code default 25
+    assert full.pt_weighted_sum is True              # PT's preference attention
+    assert full.cpl_deterministic and full.cpl_batch_size == 96   # CPL's MetaWorld config
+    assert full.data_preset == "paper" and full.results_dir == "results/paper_protocol"
+    fp = full.fingerprint("hopper-medium-replay")
+    for knob, other in (("seq_len", 25), ("pt_weighted_sum", False), ("cpl_deterministic", False),
+                        ("cpl_batch_size", 48)):
+        assert full.replace(**{knob: other}).fingerprint("hopper-medium-replay") != fp, knob
 
 
 def test_cli_arguments_select_a_sub_table(monkeypatch, tmp_path):
@@ -346,7 +358,12 @@ def _synthetic_metaworld_task(cfg, spec):
     ok = np.flatnonzero((pos + q) <= np.bincount(ep)[ep])      # segments inside one episode
     idx1, idx2 = rng.choice(ok, 40), rng.choice(ok, 40)
     labels = PreferenceLabels(idx1, idx2, scripted_labels(qdata["rewards"], idx1, idx2, q), query_len=q)
-    return TaskData(spec, "generated", qdata, labels, 39, 4, {"reference_source": "d4rl"})
+    # a second teacher of the same pairs that always disagrees: agreement with it is 1 - accuracy
+    inverted = PreferenceLabels(idx1, idx2, labels.labels[:, ::-1].copy(), query_len=q)
+    return TaskData(spec, "generated", qdata, labels, 39, 4,
+                    {"reference_source": "d4rl", "teacher": "scripted", "data_hash": "abc123",
+                     "teacher_labels": {"scripted": labels, "inverted": inverted},
+                     "stage_seconds": {"data": 0.5}})
 
 
 def test_quick_like_run_with_real_components(tmp_path):
@@ -373,10 +390,19 @@ def test_quick_like_run_with_real_components(tmp_path):
                     train_reward=counted("train_reward", base.train_reward),
                     checkpoint_ready=base.checkpoint_ready, relabel=counted("relabel", base.relabel),
                     oracle_rewards=base.oracle_rewards, train_iql=counted("iql", base.train_iql),
-                    train_cpl=counted("cpl", base.train_cpl))
+                    train_cpl=counted("cpl", base.train_cpl), reward_info=base.reward_info)
     records = run_table1(cfg, stages, progress=False, log=lambda *_: None)
     assert sorted((r.method, r.seed) for r in records) == sorted(
         (m, s) for m in ("IQL", "MR", "PrefMMT", "CPL") for s in (0, 1))
+    for r in records:      # what a record says of where it came from
+        assert r.data_hash == "abc123" and r.provenance["package_version"] and r.provenance["device"]
+        assert r.extra["stage_seconds"]["data"] == 0.5 and r.extra["stage_seconds"]["train_program"] > 0
+        if r.method in ("MR", "PrefMMT"):
+            assert r.extra["stage_seconds"]["reward_training"] > 0 and r.extra["stage_seconds"]["relabel"] > 0
+            held = r.extra["reward_model"]["heldout"]
+            assert set(held) == {"scripted", "inverted"}
+            assert held["scripted"]["n_pairs"] == held["inverted"]["n_pairs"] == 2   # the held-out pairs
+            np.testing.assert_allclose(held["scripted"]["accuracy"] + held["inverted"]["accuracy"], 1.0)
     assert calls == {"load": 1, "train_reward": 2, "relabel": 2, "iql": 1, "cpl": 1}
     for r in records:
         assert [s for s, _ in r.history] == [10, 20]
@@ -386,10 +412,10 @@ def test_quick_like_run_with_real_components(tmp_path):
     assert {r.extra["runs_in_program"] for r in iql_runs} == {6}      # oracle + 2 models x 2 seeds
     for m in ("MR", "PrefMMT"):
         for s in (0, 1):
-            assert (checkpoint_dir(cfg, "drawer-open", m, s) / "meta.json").is_file()
+            assert (checkpoint_dir(cfg, "drawer-open", m, s, "abc123") / "meta.json").is_file()
     # the two seeds of a reward model are different models (different relabelled rewards)
     data = _synthetic_metaworld_task(cfg, tcfg.task_spec("drawer-open"))
-    dirs = [checkpoint_dir(cfg, "drawer-open", "PrefMMT", s) for s in (0, 1)]
+    dirs = [checkpoint_dir(cfg, "drawer-open", "PrefMMT", s, "abc123") for s in (0, 1)]
     rew = base.relabel(cfg, data, "PrefMMT", dirs)
     assert rew.shape == (2, len(data.dataset["rewards"])) and np.all(np.isfinite(rew))
     assert np.abs(rew[0] - rew[1]).max() > 1e-4

@@ -78,7 +78,7 @@ def _write_references(root: str, cache_dir, preset_name: str, task: str, entry: 
 
 def build(preset: str, tasks: Iterable[str], cache_dir=None, progress: bool = True,
           after_piece: Optional[Callable[[str], None]] = None, env_factory: Optional[Callable] = None,
-          metaworld_preset=None, mjx_impl: str = "jax") -> Dict[str, Dict]:
+          metaworld_preset=None, mjx_impl: str = "jax", bundle_folder=None) -> Dict[str, Dict]:
     """Build everything ``tasks`` need under ``<cache_dir>/<preset>``; skip finished pieces.
 
     ``after_piece(name)`` is called after every piece (done or skipped): the tests use it to
@@ -107,9 +107,15 @@ def build(preset: str, tasks: Iterable[str], cache_dir=None, progress: bool = Tr
             results[base] = _antmaze(base, preset, cache_dir)
             continue
         if domain == "locomotion":
-            paths = locomotion.build_task(base, spec.locomotion, preset, root, manifest, spec.seed,
-                                          env_factory=env_factory, progress=progress, after_piece=after_piece,
-                                          mjx_impl=mjx_impl)
+            if spec.locomotion.rebuild is not None:      # from the committed behaviour policies
+                from prefmmt_jax.generate import behaviour
+                paths = behaviour.rebuild_task(base, spec.locomotion, preset, root, manifest, spec.seed,
+                                               env_factory=env_factory, progress=progress,
+                                               after_piece=after_piece, bundle_folder=bundle_folder)
+            else:
+                paths = locomotion.build_task(base, spec.locomotion, preset, root, manifest, spec.seed,
+                                              env_factory=env_factory, progress=progress,
+                                              after_piece=after_piece, mjx_impl=mjx_impl)
             import json
             with open(paths["references"], "r", encoding="utf-8") as handle:
                 ref_file = _write_references(root, cache_dir, preset, base, json.load(handle))
@@ -119,7 +125,7 @@ def build(preset: str, tasks: Iterable[str], cache_dir=None, progress: bool = Tr
                          "root": root, "references": ref_file, "reference_record": paths["references"]}
                 if kind in LABELLED_LOCOMOTION:
                     name = f"labels/{env_id}"
-                    manifest.run(name, recipe_hash("labels", manifest.pieces[f"{base}/{'sac+medium-replay' if kind == 'medium-replay' else 'medium-expert'}"]["hash"],
+                    manifest.run(name, recipe_hash("labels", manifest.pieces[paths["pieces"][kind]]["hash"],
                                                    spec.labels, loco_ql),
                                  label_outputs(os.path.join(root, "labels"), env_id, n_pairs),
                                  lambda p=paths[kind], e=env_id: build_labels(

@@ -177,6 +177,52 @@ def choose_medium(records: List[sac.CheckpointRecord], fraction: float,
     return min(earlier, key=lambda r: abs(r.eval_return - target))
 
 
+def task_keys(task: str, seed: int):
+    """The build's purpose keys of one task: (sac, medium, expert, references)."""
+    key = jax.random.PRNGKey(seed)
+    return jax.random.split(jax.random.fold_in(key, TASKS.index(task)), 4)
+
+
+def sac_recipe_hash(task: str, preset: LocomotionPreset, preset_name: str, seed: int, mjx_impl: str) -> str:
+    return recipe_hash("sac", task, preset_name, preset, seed,
+                       *(() if mjx_impl == "jax" else ({"mjx_impl": mjx_impl},)))
+
+
+def train_behaviour_sac(task: str, preset: LocomotionPreset, root: str, seed: int, env,
+                        progress: bool = True, resume_path: Optional[str] = None):
+    """SAC of one task, checkpointed and evaluated into ``sac_dir(root, task)``; writes
+    ``checkpoints.json`` (every checkpoint's eval return, the medium and expert picks).
+    Returns ``(final state, summary dict)``."""
+    cfg = dataclasses.replace(preset.sac, episode_length=preset.episode_length)
+    if cfg.buffer_rows < preset.n_chunks * cfg.steps_per_chunk:
+        raise PrefMMTInputError("the replay buffer would wrap before training ends", field="buffer_rows",
+                                expected=f">= {preset.n_chunks * cfg.steps_per_chunk} (medium-replay needs it)")
+    sac_key = task_keys(task, seed)[0]
+    ckdir = sac_dir(root, task)
+    eval_key, init_key = jax.random.split(jax.random.fold_in(sac_key, 7))
+    # Share one compiled rollout between evaluation, SAC's first reset and data collection
+    # when the lane counts agree (each MJX function costs 20-60 s to compile on CPU).
+    eval_fns = _rollout_fns(task, preset, env, preset.eval_episodes)
+    evaluate = sac.make_evaluator(env, cfg, preset.eval_episodes, eval_key, rollout_fns=eval_fns)
+    start = None
+    if cfg.n_envs == preset.eval_episodes:
+        start = eval_fns[0](init_key).env_state
+    state, records, history = sac.train_sac(
+        env, cfg, preset.sac_hparams, sac_key, preset.n_chunks, preset.checkpoint_every,
+        checkpoint_dir=ckdir, evaluate=evaluate, progress=progress, desc=f"SAC {task}",
+        env_state=start, resume_path=resume_path)
+    expert = choose_expert(records, preset.expert_checkpoint)
+    medium = choose_medium(records, preset.medium_fraction, expert)
+    summary = {"task": task, "checkpoints": [dataclasses.asdict(r) for r in records],
+               "medium_index": medium.index, "expert_index": expert.index,
+               "expert_rule": preset.expert_checkpoint,
+               "sac_config": cfg.to_dict(), "final_metrics": history[-1]}
+    for r in summary["checkpoints"]:
+        r["path"] = os.path.relpath(r["path"], root) if r["path"] else None
+    atomic_write_bytes(os.path.join(ckdir, "checkpoints.json"), json.dumps(summary, indent=1).encode())
+    return state, summary
+
+
 def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str, manifest, seed: int,
                env_factory: Optional[Callable] = None, progress: bool = True,
                after_piece: Optional[Callable[[str], None]] = None, mjx_impl: str = "jax") -> Dict[str, str]:
@@ -187,14 +233,8 @@ def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str,
     file's attrs; the default JAX backend keeps the hashes it always had."""
     solver = build_solver(preset, mjx_impl)
     cfg = preset.sac
-    if cfg.buffer_rows < preset.n_chunks * cfg.steps_per_chunk:
-        raise PrefMMTInputError("the replay buffer would wrap before training ends", field="buffer_rows",
-                                expected=f">= {preset.n_chunks * cfg.steps_per_chunk} (medium-replay needs it)")
-    cfg = dataclasses.replace(cfg, episode_length=preset.episode_length)
-    key = jax.random.PRNGKey(seed)
-    sac_key, med_key, exp_key, ref_key = jax.random.split(jax.random.fold_in(key, TASKS.index(task)), 4)
-    h_sac = recipe_hash("sac", task, preset_name, preset, seed,
-                        *(() if mjx_impl == "jax" else ({"mjx_impl": mjx_impl},)))
+    _, med_key, exp_key, ref_key = task_keys(task, seed)
+    h_sac = sac_recipe_hash(task, preset, preset_name, seed, mjx_impl)
     ckdir = sac_dir(root, task)
     summary_path = os.path.join(ckdir, "checkpoints.json")
     mr_path = dataset_path(root, task, "medium-replay")
@@ -208,40 +248,20 @@ def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str,
         return env
 
     def build_sac():
-        records: List[sac.CheckpointRecord] = []
-        e = get_env()
-        eval_key, init_key = jax.random.split(jax.random.fold_in(sac_key, 7))
-        # Share one compiled rollout between evaluation, SAC's first reset and data collection
-        # when the lane counts agree (each MJX function costs 20-60 s to compile on CPU).
-        eval_fns = _rollout_fns(task, preset, e, preset.eval_episodes)
-        evaluate = sac.make_evaluator(e, cfg, preset.eval_episodes, eval_key, rollout_fns=eval_fns)
-        start = None
-        if cfg.n_envs == preset.eval_episodes:
-            start = eval_fns[0](init_key).env_state
-        state, records, history = sac.train_sac(
-            e, cfg, preset.sac_hparams, sac_key, preset.n_chunks, preset.checkpoint_every,
-            checkpoint_dir=ckdir, evaluate=evaluate, progress=progress, desc=f"SAC {task}",
-            env_state=start, resume_path=resume_path)
-        expert = choose_expert(records, preset.expert_checkpoint)
-        medium = choose_medium(records, preset.medium_fraction, expert)
-        rows = sac.export_buffer(state.buffer, rows=medium.env_steps)
+        state, summary = train_behaviour_sac(task, preset, root, seed, get_env(), progress, resume_path)
+        ckpts = summary["checkpoints"]
+        medium, expert = ckpts[summary["medium_index"]], ckpts[summary["expert_index"]]
+        rows = sac.export_buffer(state.buffer, rows=medium["env_steps"])
         attrs = base_attrs(task, "medium-replay", preset_name, seed,
-                           f"SAC replay buffer up to checkpoint {medium.index}", "replay buffer up to the medium checkpoint",
-                           mjx_impl)
-        attrs.update(medium_checkpoint=medium.index, medium_eval_return=medium.eval_return,
-                     expert_checkpoint=expert.index, expert_eval_return=expert.eval_return,
+                           f"SAC replay buffer up to checkpoint {medium['index']}",
+                           "replay buffer up to the medium checkpoint", mjx_impl)
+        attrs.update(medium_checkpoint=medium["index"], medium_eval_return=medium["eval_return"],
+                     expert_checkpoint=expert["index"], expert_eval_return=expert["eval_return"],
                      quality_note=preset.policy_quality_note)
         write_d4rl_hdf5(mr_path, to_d4rl(rows), attrs)
-        summary = {"task": task, "checkpoints": [dataclasses.asdict(r) for r in records],
-                   "medium_index": medium.index, "expert_index": expert.index,
-                   "expert_rule": preset.expert_checkpoint,
-                   "sac_config": cfg.to_dict(), "final_metrics": history[-1]}
-        for r in summary["checkpoints"]:
-            r["path"] = os.path.relpath(r["path"], root) if r["path"] else None
-        atomic_write_bytes(summary_path, json.dumps(summary, indent=1).encode())
-        return {"medium_index": medium.index, "medium_eval_return": medium.eval_return,
-                "expert_index": expert.index, "expert_eval_return": expert.eval_return,
-                "sac_train_seconds": records[-1].train_seconds}
+        return {"medium_index": medium["index"], "medium_eval_return": medium["eval_return"],
+                "expert_index": expert["index"], "expert_eval_return": expert["eval_return"],
+                "sac_train_seconds": ckpts[-1]["train_seconds"]}
 
     # A killed build resumes SAC after its last checkpoint (the recipe hash names the file, so a
     # changed recipe starts afresh); the file goes once the piece is recorded as done.
@@ -321,4 +341,5 @@ def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str,
     manifest.run(f"{task}/references", recipe_hash("references", h_sac, preset.reference_episodes),
                  [ref_path], build_refs)
     done(f"{task}/references")
-    return {kind: dataset_path(root, task, kind) for kind in DATASETS} | {"references": ref_path}
+    pieces = {kind: f"{task}/{kind}" for kind in DATASETS} | {"medium-replay": f"{task}/sac+medium-replay"}
+    return {kind: dataset_path(root, task, kind) for kind in DATASETS} | {"references": ref_path, "pieces": pieces}

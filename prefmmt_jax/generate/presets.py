@@ -25,6 +25,16 @@ EXPERT_CHECKPOINTS = ("final", "best")   # LocomotionPreset.expert_checkpoint
 
 
 @dataclasses.dataclass(frozen=True)
+class RebuildPreset:
+    """Rollouts of the committed behaviour policies (``generate.behaviour``): ``groups`` policies x
+    ``lanes`` auto-reset lanes x ``steps`` steps per compiled pass (``call_steps`` per call)."""
+    groups: int = 25
+    lanes: int = 40
+    steps: int = 1000
+    call_steps: int = 100
+
+
+@dataclasses.dataclass(frozen=True)
 class LocomotionPreset:
     sac: SACConfig
     sac_hparams: SACHparams
@@ -47,6 +57,8 @@ class LocomotionPreset:
     # every lane has ended an episode (a policy that falls at step 200 costs 2 calls, not 10)
     rollout_chunk_steps: int = 100
     policy_quality_note: str = ""
+    # set: the datasets are rebuilt from the committed SAC actors instead of training SAC
+    rebuild: Optional[RebuildPreset] = dataclasses.field(default=None, metadata={"recipe_omit_default": True})
 
     def __post_init__(self):
         if self.expert_checkpoint not in EXPERT_CHECKPOINTS:
@@ -146,6 +158,22 @@ PRESETS: Dict[str, Preset] = {
         labels=LabelPreset(n_pairs=40, num_query_options=(10, 20, 40), locomotion_query_len=20),
     ),
 }
+
+
+# The paper-protocol data: the full preset's sizes, its locomotion datasets rebuilt from the
+# committed SAC actors of a full-preset run (generate/behaviour_policies/), the rest as in full.
+PRESETS["paper"] = dataclasses.replace(
+    PRESETS["full"], name="paper",
+    locomotion=dataclasses.replace(
+        PRESETS["full"].locomotion, rebuild=RebuildPreset(), reference_episodes=500,
+        policy_quality_note="rebuilt from the committed actors of one full-preset SAC run (1M transitions): "
+                            "expert = its best-evaluated checkpoint, medium = the earlier checkpoint closest "
+                            "to 1/3 of that return; medium-replay = one block per checkpoint interval"))
+PRESETS["test-rebuild"] = dataclasses.replace(
+    PRESETS["test"], name="test-rebuild",
+    locomotion=dataclasses.replace(PRESETS["test"].locomotion, rebuild=RebuildPreset(groups=4, lanes=4, steps=100,
+                                                                                     call_steps=50),
+                                   reference_episodes=8))
 
 
 def get_preset(name: str) -> Preset:

@@ -105,8 +105,11 @@ class Table1Config:
     model_preset: str = "paper"           # models.get_config preset
     reward_epochs: int = 10_000
     reward_batch_size: int = 256
-    # relabelling (pt_contract.md §4.3; PT's default window is 25)
-    seq_len: int = 25
+    # PT column: the paper's preference attention (PT's README command leaves it off: --pt_weighted_sum false)
+    pt_weighted_sum: bool = True
+    # relabelling (pt_contract.md §4.3): the paper's window of T = 100 past transitions, the length
+    # the sequence models were trained on (PT's code default is 25: --seq_len 25)
+    seq_len: int = 100
     relabel_batch_size: int = 4096        # windows per relabel call and model (memory knob only)
     # IQL
     iql_updates: int = 1_000_000
@@ -117,24 +120,27 @@ class Table1Config:
     # bf16 Adam moments x1.10 for 256 vmapped runs on an H100 (BENCHMARKS.md); they change the numbers
     iql_compute_dtype: str = "float32"
     iql_adam_moments: str = "float32"
-    # CPL (prefmmt_model.md §5.4)
+    # CPL (prefmmt_model.md §5.4), as CPL's MetaWorld config: deterministic actor scored by
+    # -||mu(s) - a||^2 and 96 comparisons a batch (--cpl_gaussian / --cpl_batch_size 48: our old reading)
     cpl_updates: int = 500_000
-    cpl_batch_size: int = 48              # pairs (= CPL's 96 segments)
+    cpl_batch_size: int = 96              # pairs per update
+    cpl_deterministic: bool = True
     cpl_hidden: tuple[int, ...] = (512, 512)
     cpl_warmup: int = 10_000
-    # evaluation (pt_contract.md §6.3)
-    eval_gym: EvalSchedule = EvalSchedule(5_000, 10)
+    # evaluation (pt_contract.md §6.3: 10 / 100 episodes). A cell is the FINAL evaluation; PT's
+    # every-5k schedule only adds curve points (200 rollouts of 1000 steps per run), so every 100k
+    eval_gym: EvalSchedule = EvalSchedule(100_000, 10)
     eval_antmaze: EvalSchedule = EvalSchedule(100_000, 100)
-    eval_metaworld: EvalSchedule = EvalSchedule(5_000, 10)
+    eval_metaworld: EvalSchedule = EvalSchedule(100_000, 10)
     eval_max_steps: int | None = None     # cap on episode length (tests only; None = the env's)
     # data sources
     data_source: str = "auto"             # auto | generated | pt_d4rl
-    data_preset: str = "full"             # generate.ensure_task_data preset
+    data_preset: str = "paper"            # generate.ensure_task_data preset (paper: from committed actors)
     d4rl_dir: str | None = None
     labels_dir: str | None = None
     trust_pickle: bool = False
     cache_dir: str | None = None          # generated data cache (default: generate's own)
-    results_dir: str = "results"
+    results_dir: str = "results/paper_protocol"
 
     def __post_init__(self):
         for t in self.tasks:
@@ -203,7 +209,7 @@ class Table1Config:
         keys = ("preset", "num_query", "query_len", "model_preset", "reward_epochs",
                 "reward_batch_size", "seq_len", "iql_updates", "iql_batch_size", "iql_hidden",
                 "cpl_updates", "cpl_batch_size", "cpl_hidden", "cpl_warmup", "data_preset",
-                "eval_max_steps")
+                "eval_max_steps", "pt_weighted_sum", "cpl_deterministic")
         fp = {k: getattr(self, k) for k in keys}
         fp["iql_hidden"] = list(self.iql_hidden)
         fp["cpl_hidden"] = list(self.cpl_hidden)
@@ -235,7 +241,7 @@ def preset_config(preset: str = "full", **overrides) -> Table1Config:
             cpl_updates=1_000, cpl_batch_size=16, cpl_hidden=(64, 64), cpl_warmup=100,
             eval_gym=EvalSchedule(1_000, 2), eval_antmaze=EvalSchedule(1_000, 2),
             eval_metaworld=EvalSchedule(1_000, 2),
-            data_source="generated", data_preset="tiny",
+            data_source="generated", data_preset="tiny", results_dir="results",
             d4rl_dir=os.environ.get("D4RL_DATASET_DIR"))
     else:
         raise PrefMMTInputError(f"unknown preset {preset!r}", field="preset", expected="full | quick")

@@ -40,6 +40,8 @@ class ResultRecord:
     wall_s: float = 0.0
     extra: dict = field(default_factory=dict)
     version: int = RECORD_VERSION
+    data_hash: str | None = None                 # content hash of the dataset + labels the run read
+    provenance: dict = field(default_factory=dict)  # package version, commit, libraries, device, time
 
     @property
     def key(self) -> tuple[str, str, int, str]:
@@ -62,7 +64,8 @@ class ResultRecord:
                        preset=str(d["preset"]), source=str(d.get("source", "generated")),
                        score=float(d["score"]), history=history,
                        fingerprint=dict(d.get("fingerprint", {})), wall_s=float(d.get("wall_s", 0.0)),
-                       extra=dict(d.get("extra", {})), version=int(d.get("version", RECORD_VERSION)))
+                       extra=dict(d.get("extra", {})), version=int(d.get("version", RECORD_VERSION)),
+                       data_hash=d.get("data_hash"), provenance=dict(d.get("provenance", {})))
         except (TypeError, ValueError) as err:
             raise PrefMMTInputError(f"line {line}: bad record ({err})", file=file, field="history/score",
                                     expected="numbers") from err
@@ -82,12 +85,13 @@ def _json_safe(x):
 
 
 def make_record(task, method, seed, preset, source, result: RunResult, fingerprint=None,
-                wall_s=0.0) -> ResultRecord:
+                wall_s=0.0, data_hash=None, provenance=None) -> ResultRecord:
     return ResultRecord(task=task, method=method, seed=int(seed), preset=preset, source=source,
                         score=float(result.score),
                         history=tuple((int(s), float(v)) for s, v in result.history),
                         fingerprint=_json_safe(dict(fingerprint or {})), wall_s=float(wall_s),
-                        extra=_json_safe(dict(result.extra)))
+                        extra=_json_safe(dict(result.extra)), data_hash=data_hash,
+                        provenance=_json_safe(dict(provenance or {})))
 
 
 def atomic_write_text(path: pathlib.Path, text: str) -> None:

@@ -49,6 +49,7 @@ class Stages:
     oracle_rewards(cfg, data) -> float32 [N]        (task reward, IQL's own normalisation)
     train_iql(cfg, data, rewards [R, N], seeds [R], names [R]) -> list[RunResult] (one program)
     train_cpl(cfg, data, queries, seeds) -> list[RunResult]
+    reward_info(ckpt_dir) -> dict                  (held-out agreement etc. for the record; optional)
     """
     load_task: Callable
     select_queries: Callable
@@ -58,18 +59,24 @@ class Stages:
     oracle_rewards: Callable
     train_iql: Callable
     train_cpl: Callable
+    reward_info: Callable = lambda ckpt_dir: {}
 
 
 def results_path(cfg: Table1Config) -> pathlib.Path:
     return pathlib.Path(cfg.results_dir) / "table1.jsonl"
 
 
-def reward_fingerprint(cfg: Table1Config, task: str) -> str:
-    """A short hash of what a reward checkpoint depends on, so stale checkpoints are not reused."""
+def reward_fingerprint(cfg: Table1Config, task: str, data_hash: str | None = None) -> str:
+    """A short hash of what a reward checkpoint depends on (settings and the content hash of the
+    data and labels read), so a checkpoint of other settings or other data is never reused."""
     keys = dict(preset=cfg.preset, num_query=cfg.num_query, query_len=cfg.query_len,
                 model_preset=cfg.model_preset, reward_epochs=cfg.reward_epochs,
                 reward_batch_size=cfg.reward_batch_size, data_preset=cfg.data_preset,
                 source=cfg.source_for(task))
+    if cfg.pt_weighted_sum is not True:      # only when off: older checkpoints keep their folders
+        keys["pt_weighted_sum"] = cfg.pt_weighted_sum
+    if data_hash is not None:
+        keys["data_hash"] = data_hash
     return hashlib.sha1(json.dumps(keys, sort_keys=True).encode()).hexdigest()[:10]
 
 
@@ -78,11 +85,12 @@ def _process() -> tuple[int, int]:
     return jax.process_index(), jax.process_count()
 
 
-def checkpoint_dir(cfg: Table1Config, task: str, method: str, seed: int) -> pathlib.Path:
+def checkpoint_dir(cfg: Table1Config, task: str, method: str, seed: int,
+                   data_hash: str | None = None) -> pathlib.Path:
     """``<results>/checkpoints/<preset>-<hash>/<task>/<method>/seed<k>``.  On several hosts each
     process trains (deterministically, identically) into its own ``proc<i>`` folder, so no two
     processes write the same checkpoint."""
-    root = pathlib.Path(cfg.results_dir) / "checkpoints" / f"{cfg.preset}-{reward_fingerprint(cfg, task)}"
+    root = pathlib.Path(cfg.results_dir) / "checkpoints" / f"{cfg.preset}-{reward_fingerprint(cfg, task, data_hash)}"
     index, count = _process()
     if count > 1:
         root = root / f"proc{index}"
@@ -115,11 +123,23 @@ def _progress(total, enabled, desc):
 def run_task(cfg: Table1Config, stages: Stages, spec: TaskSpec, todo: Sequence[tuple[str, int]],
              store: ResultStore, on_record=None, log=print) -> list[ResultRecord]:
     """Do the pending runs of one task; add each record to ``store`` as soon as it exists."""
+    from prefmmt_jax.provenance import provenance
+
     fp = cfg.fingerprint(spec.name)
     written = []
+    origin = provenance()
+    stage_seconds: dict[str, dict] = {}          # method -> its stages' wall-clock seconds
+    reward_infos: dict[tuple[str, int], dict] = {}
 
     def add(method, seed, result: RunResult, wall_s, source):
-        rec = make_record(spec.name, method, seed, cfg.preset, source, result, fp, wall_s)
+        extra = dict(result.extra, stage_seconds={**data.info.get("stage_seconds", {}),
+                                                  **stage_seconds.get(method, {}),
+                                                  **{f"{k}_program": v for k, v in
+                                                     result.extra.get("program_seconds", {}).items()}},
+                     **({"reward_model": reward_infos[(method, seed)]} if (method, seed) in reward_infos else {}))
+        result = RunResult(result.score, result.history, extra)
+        rec = make_record(spec.name, method, seed, cfg.preset, source, result, fp, wall_s,
+                          data_hash=data.info.get("data_hash"), provenance=origin)
         if _process()[0] == 0:           # only process 0 writes the results file
             store.add(rec)
         written.append(rec)
@@ -135,13 +155,20 @@ def run_task(cfg: Table1Config, stages: Stages, spec: TaskSpec, todo: Sequence[t
         mseeds = [s for m, s in todo if m == method]
         if not mseeds:
             continue
-        dirs = [checkpoint_dir(cfg, spec.name, method, s) for s in mseeds]
+        dirs = [checkpoint_dir(cfg, spec.name, method, s, data.info.get("data_hash")) for s in mseeds]
         missing = [(s, d) for s, d in zip(mseeds, dirs) if not stages.checkpoint_ready(d)]
+        times = stage_seconds.setdefault(method, {})
         if missing:
             log(f"[{spec.name}] training {method} reward model, seeds {[s for s, _ in missing]}")
+            t0 = time.perf_counter()
             stages.train_reward(cfg, data, queries, method, tuple(s for s, _ in missing),
                                 [d for _, d in missing])
+            times["reward_training"] = round(time.perf_counter() - t0, 2)
+        for s, d in zip(mseeds, dirs):
+            reward_infos[(method, s)] = stages.reward_info(d)
+        t0 = time.perf_counter()
         rewards = np.asarray(stages.relabel(cfg, data, method, dirs), dtype=np.float32)
+        times["relabel"] = round(time.perf_counter() - t0, 2)
         if rewards.shape[0] != len(mseeds):
             raise RuntimeError(f"relabel returned {rewards.shape[0]} reward vectors for {len(mseeds)} seeds")
         names += [method] * len(mseeds)

@@ -8,7 +8,9 @@ rollouts vmapped over runs x episodes (MJX) or one batched MetaWorld env per run
 """
 from __future__ import annotations
 
+import json
 import pathlib
+import time
 from typing import Sequence
 
 import jax
@@ -16,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from prefmmt_jax import parallel as par
+from prefmmt_jax.data import content_hash
 from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.table1.config import Table1Config, TaskSpec
 from prefmmt_jax.table1.records import RunResult
@@ -49,6 +52,7 @@ def d4rl_file(d4rl_dir: str, d4rl_id: str) -> pathlib.Path:
 def load_task(cfg: Table1Config, spec: TaskSpec) -> TaskData:
     from prefmmt_jax.data import d4rl, labels as labels_mod
 
+    t0 = time.perf_counter()
     source = cfg.source_for(spec.name)
     info = {}
     if source == "pt_d4rl":
@@ -68,11 +72,18 @@ def load_task(cfg: Table1Config, spec: TaskSpec) -> TaskData:
         teacher = GENERATED_TEACHER if GENERATED_TEACHER in teachers else sorted(teachers)[0]
         labels = labels_mod.load_labels(teachers[teacher]["npz"])
         info["teacher"] = teacher
+        # every teacher's labels of the same pairs: held-out agreement is reported against each
+        info["teacher_labels"] = {t: labels_mod.load_labels(v["npz"]) for t, v in sorted(teachers.items())}
         info.update(hdf5=str(paths["hdf5"]), reference_path=paths.get("references"),
                     reference_source="ours" if paths.get("references") else "d4rl")
+    info["data_hash"] = content_hash.array_digest(
+        {"dataset": {k: v for k, v in raw.items() if isinstance(v, np.ndarray)},
+         "labels": {t: {"digest": np.frombuffer(content_hash.labels_digest(lab).encode(), np.uint8)}
+                    for t, lab in info.get("teacher_labels", {source: labels}).items()}})
     qdata = d4rl.qlearning_dataset(raw, max_episode_steps=spec.horizon)
     qdata = {k: v for k, v in qdata.items() if isinstance(v, np.ndarray)}
     qdata["dones_float"] = d4rl.dones_float(qdata)
+    info["stage_seconds"] = {"data": round(time.perf_counter() - t0, 2)}
     return TaskData(spec, source, qdata, labels, int(qdata["observations"].shape[-1]),
                     int(qdata["actions"].shape[-1]), info)
 
@@ -101,23 +112,69 @@ def train_reward(cfg: Table1Config, data: TaskData, queries, method: str, seeds:
 
     train_labels, held_labels = queries
     query_len = _query_len(cfg, data)
-    model_cfg = models.get_config(method, preset=cfg.model_preset)
+    model_cfg = reward_model_config(cfg, method)
     train_cfg = training.default_train_config(
         method, n_epochs=cfg.reward_epochs, batch_size=cfg.reward_batch_size, query_len=query_len,
         num_query=len(train_labels), eval_every=max(1, min(5, cfg.reward_epochs)))
     hparams = training.default_hparams(method)
     train_pairs = _pairs(cfg, data, train_labels)
     held_pairs = _pairs(cfg, data, held_labels) if len(held_labels) else None
+    t0 = time.perf_counter()
     result = training.fit_many_seeds(model_cfg, train_cfg, hparams, train_pairs, held_pairs,
                                      seeds=tuple(int(s) for s in seeds), progress=True)
+    seconds = round(time.perf_counter() - t0, 2)
+    agreement = heldout_agreement(cfg, data, result, queries)
     for i, (seed, path) in enumerate(zip(seeds, ckpt_dirs)):
         params = jax.tree_util.tree_map(lambda x: np.asarray(x[i]), result.best_params)
         info = {"task": data.spec.name, "method": method, "seed": int(seed), "source": data.source,
                 "best_epoch": int(np.asarray(result.best_epoch)[i]),
                 "best_loss": float(np.asarray(result.best_loss)[i]),
-                "n_train_pairs": len(train_labels), "n_heldout_pairs": len(held_labels)}
+                "n_train_pairs": len(train_labels), "n_heldout_pairs": len(held_labels),
+                "heldout": {t: {k: v[i] for k, v in m.items()} for t, m in agreement.items()},
+                "data_hash": data.info.get("data_hash"), "train_seconds": seconds,
+                "seeds_in_program": len(seeds)}
         training.save_reward_model(str(path), model_cfg, params, data.obs_dim, data.act_dim,
                                    query_len=query_len, info=info)
+
+
+def reward_model_config(cfg: Table1Config, method: str):
+    from prefmmt_jax import models
+    if method == "PT":
+        return models.get_config(method, preset=cfg.model_preset, use_weighted_sum=cfg.pt_weighted_sum)
+    return models.get_config(method, preset=cfg.model_preset)
+
+
+def heldout_agreement(cfg: Table1Config, data: TaskData, result, queries) -> dict:
+    """{teacher: {"accuracy", "loss", "n_pairs", "n_ties": [R]}} of each seed's best params on the
+    held-out pairs, labelled by every teacher the data have (the synthetic one trained the models).
+    Accuracy is over the pairs the teacher did not call a tie."""
+    from prefmmt_jax.data.labels import select_queries as select
+    from prefmmt_jax.training.trainer import evaluate_params_many, prepare_pairs
+
+    _, held = queries
+    if not len(held):
+        return {}
+    out = {}
+    teachers = data.info.get("teacher_labels") or {data.info.get("teacher", data.source): data.labels}
+    for teacher, labels in teachers.items():
+        _, t_held = select(labels, num_query=min(cfg.num_query, len(labels)), rule=QUERY_RULE)
+        if not (np.array_equal(t_held.indices_1, held.indices_1) and np.array_equal(t_held.indices_2, held.indices_2)):
+            raise PrefMMTInputError(f"the {teacher} teacher labels other pairs", field="labels",
+                                    expected="every teacher on the same query pairs")
+        pairs = _pairs(cfg, data, t_held)
+        metrics = evaluate_params_many(result.best_params, result.state, prepare_pairs(pairs))
+        out[teacher] = {"accuracy": [float(x) for x in np.asarray(metrics["accuracy"])],
+                        "loss": [float(x) for x in np.asarray(metrics["loss"])],
+                        "n_pairs": [int(x) for x in np.asarray(metrics["n_pairs"])],
+                        "n_ties": [int(x) for x in np.asarray(metrics["n_ties"])]}
+    return out
+
+
+def reward_info(path: pathlib.Path) -> dict:
+    """What a reward checkpoint's ``meta.json`` says of its training (held-out agreement, time)."""
+    meta = json.loads((pathlib.Path(path) / "meta.json").read_text())
+    info = meta.get("info", {})
+    return {k: info[k] for k in ("heldout", "best_epoch", "train_seconds", "seeds_in_program") if k in info}
 
 
 def checkpoint_ready(path: pathlib.Path) -> bool:
@@ -255,7 +312,7 @@ def train_iql(cfg: Table1Config, data: TaskData, rewards: np.ndarray, seeds: Seq
     dataset = dict(par.replicate(shared, mesh), rewards=run_rewards)
 
     actor = iql.actor_def(iql_cfg, data.act_dim)
-    histories, extras, metrics = _train_and_evaluate(
+    histories, extras, metrics, seconds = _train_and_evaluate(
         cfg, data, actor, lambda st, n: iql.update_runs(st, dataset, n, per_run_keys=("rewards",)),
         states, cfg.iql_updates, seeds, n_real, f"IQL {data.spec.name} x{n_real} runs")
     final_metrics = jax.device_get(par.unpad(metrics, n_real))
@@ -263,7 +320,7 @@ def train_iql(cfg: Table1Config, data: TaskData, rewards: np.ndarray, seeds: Seq
     for r in range(n_real):
         extra = {"final_eval": extras[r][-1], "eval_details": extras[r],
                  "iql_metrics": {k: float(v[r]) for k, v in final_metrics.items()},
-                 "runs_in_program": n_real, "devices": n_dev, "method": names[r]}
+                 "runs_in_program": n_real, "devices": n_dev, "method": names[r], "program_seconds": seconds}
         out.append(RunResult(histories[r][-1][1], tuple(histories[r]), extra))
     return out
 
@@ -272,7 +329,8 @@ def _train_and_evaluate(cfg: Table1Config, data: TaskData, actor, update, states
                         seeds: Sequence[int], n_real: int, desc: str):
     """Run `update(states, n)` in chunks up to `total` updates, evaluating every run's deterministic
     policy at the task's evaluation points. Returns per-run histories [(step, score)], per-run
-    evaluation details and the metrics of the last chunk (still padded)."""
+    evaluation details, the metrics of the last chunk (still padded) and the wall-clock seconds
+    {"train", "eval"} of the program (compiles included)."""
     from tqdm.auto import tqdm
 
     def policy(params, obs):
@@ -286,20 +344,29 @@ def _train_and_evaluate(cfg: Table1Config, data: TaskData, actor, update, states
     points = set(_eval_points(total, schedule.every))
     stops = sorted(points | set(range(cfg.iql_chunk, total, cfg.iql_chunk)))
     done, metrics = 0, None
+    seconds = {"train": 0.0, "eval": 0.0}
     with tqdm(total=total, desc=desc, unit="upd", leave=False) as bar:
         for stop in stops:
+            t0 = time.perf_counter()
             states, metrics = update(states, stop - done)
+            jax.block_until_ready(metrics)
+            seconds["train"] += time.perf_counter() - t0
             bar.update(stop - done)
             done = stop
             if stop in points:
+                t0 = time.perf_counter()
                 keys = jax.vmap(lambda k: jax.random.fold_in(k, stop))(eval_keys)
                 scores, ext = evaluator(states.actor.params, keys)   # padded + sharded params
+                seconds["eval"] += time.perf_counter() - t0
+                bad = [r for r in range(n_real) if not np.isfinite(scores[r])]
+                if bad:
+                    raise FloatingPointError(f"{desc}: non-finite evaluation score of runs {bad} at update {stop}")
                 for r in range(n_real):
                     histories[r].append((stop, scores[r]))
                     extras[r].append(ext[r])
                 bar.set_postfix(mean_score=f"{np.mean(scores):.1f}")
     evaluator.close()
-    return histories, extras, metrics
+    return histories, extras, metrics, {k: round(v, 2) for k, v in seconds.items()}
 
 
 # ----------------------------------------------------------------------------- CPL
@@ -310,7 +377,8 @@ def train_cpl(cfg: Table1Config, data: TaskData, queries, seeds: Sequence[int]) 
     train_labels, _ = queries
     pairs = cpl.pair_dataset(_pairs(cfg, data, train_labels))
     cpl_cfg = cpl.CPLConfig(hidden_dims=tuple(cfg.cpl_hidden), batch_size=cfg.cpl_batch_size,
-                            max_steps=cfg.cpl_updates, warmup_steps=min(cfg.cpl_warmup, cfg.cpl_updates))
+                            max_steps=cfg.cpl_updates, warmup_steps=min(cfg.cpl_warmup, cfg.cpl_updates),
+                            deterministic_policy=cfg.cpl_deterministic)
     states = cpl.init_runs(_run_keys(seeds, _CPL_TAG), cpl.CPLHparams.cpl(), cpl_cfg, data.obs_dim,
                            data.act_dim)
     mesh = par.run_mesh()
@@ -318,18 +386,18 @@ def train_cpl(cfg: Table1Config, data: TaskData, queries, seeds: Sequence[int]) 
     states = par.shard_runs(states, mesh)
     pairs = par.replicate(pairs, mesh)
     actor = cpl.actor_def(cpl_cfg, data.act_dim)
-    histories, extras, metrics = _train_and_evaluate(
+    histories, extras, metrics, seconds = _train_and_evaluate(
         cfg, data, actor, lambda st, n: cpl.update_runs(st, pairs, n), states, cfg.cpl_updates, seeds,
         n_real, f"CPL {data.spec.name} x{n_real} runs")
     final_metrics = jax.device_get(par.unpad(metrics, n_real))
     return [RunResult(histories[r][-1][1], tuple(histories[r]),
                       {"final_eval": extras[r][-1], "eval_details": extras[r],
                        "cpl_metrics": {k: float(v[r]) for k, v in final_metrics.items()},
-                       "runs_in_program": n_real, "devices": par.mesh_size(mesh)})
+                       "runs_in_program": n_real, "devices": par.mesh_size(mesh), "program_seconds": seconds})
             for r in range(n_real)]
 
 
 def real_stages() -> Stages:
     return Stages(load_task=load_task, select_queries=select_queries, train_reward=train_reward,
                   checkpoint_ready=checkpoint_ready, relabel=relabel, oracle_rewards=oracle_rewards,
-                  train_iql=train_iql, train_cpl=train_cpl)
+                  train_iql=train_iql, train_cpl=train_cpl, reward_info=reward_info)

@@ -1,0 +1,33 @@
+"""Content hashes of what a run actually read: arrays by key, dtype, shape and bytes.
+
+File bytes are not stable (HDF5 stores creation times, npz stores zip dates); the arrays are. Two
+datasets with the same hash are the same numbers, whatever file they came from."""
+from __future__ import annotations
+
+import hashlib
+from typing import Mapping
+
+import numpy as np
+
+
+def array_digest(arrays: Mapping[str, object], prefix: str = "") -> str:
+    """sha256 over ``arrays`` in sorted key order (non-array values are skipped)."""
+    h = hashlib.sha256()
+    for key in sorted(arrays):
+        value = arrays[key]
+        if isinstance(value, Mapping):
+            h.update(f"{prefix}{key}/{array_digest(value)}".encode())
+            continue
+        if not isinstance(value, np.ndarray):
+            continue
+        value = np.ascontiguousarray(value)
+        h.update(f"{prefix}{key}|{value.dtype.str}|{value.shape}|".encode())
+        h.update(value.tobytes())
+    return h.hexdigest()
+
+
+def labels_digest(labels) -> str:
+    """sha256 of a ``PreferenceLabels``' pairs, labels and query length."""
+    return array_digest({"indices_1": np.asarray(labels.indices_1), "indices_2": np.asarray(labels.indices_2),
+                         "labels": np.asarray(labels.labels),
+                         "query_len": np.asarray([int(labels.query_len)])})

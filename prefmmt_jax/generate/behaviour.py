@@ -1,0 +1,349 @@
+"""Behaviour policies as committed files, and the locomotion datasets rebuilt from them.
+
+Training SAC to expert takes minutes of GPU time per task and is not bit-reproducible across
+machines; its result is small. So the ``paper`` data preset does not train SAC: it rolls out the
+SAC actors stored in ``behaviour_policies/<task>.npz`` (+ ``.json``), kilobytes that live in the
+repository. On one device and jax version every rebuild gives the same arrays (their content hash
+is in every Table 1 record).
+
+A bundle holds the actors of the SAC checkpoints ``0 .. medium`` and the expert checkpoint of one
+full-preset SAC run (``export_bundle``), with every checkpoint's evaluation. The rebuild:
+  * ``medium-replay`` (D4RL: SAC's replay buffer until the medium checkpoint): one block of rows
+    per checkpoint interval (as many as SAC collected in it), the first block of uniform random
+    actions (SAC's own start), block ``i >= 1`` of sampled actions of checkpoint ``i - 1``: the
+    policy that was collecting during that interval, frozen at the interval's start;
+  * ``medium`` / ``expert``: ``medium_transitions`` / ``expert_transitions`` sampled rows of the
+    medium / expert actor; ``medium-expert``: both stitched (D4RL's rule, as ``locomotion``);
+  * references: first-episode returns of uniform random actions and of the deterministic expert.
+Every rollout is one compiled function: ``groups`` x ``lanes`` auto-reset lanes, one policy per
+group, ``steps`` steps per lane (one time limit), so a pass makes ``groups * lanes * steps`` rows.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+from typing import Callable, Dict, List, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import traverse_util
+
+from prefmmt_jax.data.atomic import atomic_write_bytes
+from prefmmt_jax.data.d4rl import load_d4rl_hdf5, write_d4rl_hdf5
+from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.generate import locomotion
+from prefmmt_jax.generate.presets import LocomotionPreset, RebuildPreset, recipe_hash
+from prefmmt_jax.rl import sac
+from prefmmt_jax.rl.networks import TanhGaussianPolicy
+
+BUNDLE_DIR = pathlib.Path(__file__).parent / "behaviour_policies"
+BUNDLE_VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Bundle:
+    task: str
+    meta: Dict                    # checkpoints (index, transitions, eval_return), picks, SAC config
+    actors: Dict[int, Dict]       # checkpoint index -> actor params
+    digest: str                   # sha256 of the npz file: the data recipe depends on it
+
+    @property
+    def medium_index(self) -> int:
+        return int(self.meta["medium_index"])
+
+    @property
+    def expert_index(self) -> int:
+        return int(self.meta["expert_index"])
+
+
+def bundle_paths(task: str, folder=None) -> tuple[pathlib.Path, pathlib.Path]:
+    folder = pathlib.Path(folder) if folder is not None else BUNDLE_DIR
+    return folder / f"{task}.npz", folder / f"{task}.json"
+
+
+def _sha256(path) -> str:
+    import hashlib
+    h = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def export_bundle(task: str, root: str, out_folder, obs_dim: int, act_dim: int) -> tuple[str, str]:
+    """The actors of checkpoints ``0..medium`` and the expert of the SAC run under ``root``
+    (``locomotion.train_behaviour_sac``'s ``checkpoints.json``) into ``<out>/<task>.npz/.json``."""
+    summary_path = os.path.join(locomotion.sac_dir(root, task), "checkpoints.json")
+    with open(summary_path, "r", encoding="utf-8") as handle:
+        summary = json.load(handle)
+    hidden = tuple(summary["sac_config"]["hidden_dims"])
+    keep = sorted(set(range(summary["medium_index"] + 1)) | {summary["expert_index"]})
+    actors = {i: sac.load_actor_params(os.path.join(root, summary["checkpoints"][i]["path"]), obs_dim,
+                                       act_dim, hidden) for i in keep}
+    meta = {"obs_dim": int(obs_dim), "act_dim": int(act_dim), "hidden_dims": list(hidden),
+            "medium_index": summary["medium_index"], "expert_index": summary["expert_index"],
+            "expert_rule": summary["expert_rule"], "sac_config": summary["sac_config"],
+            "checkpoints": [{k: c[k] for k in ("index", "env_steps", "transitions", "updates",
+                                                "eval_return", "train_seconds")}
+                            for c in summary["checkpoints"]]}
+    return write_bundle(task, actors, meta, out_folder)
+
+
+def write_bundle(task: str, actors: Dict[int, Dict], meta: Dict, out_folder) -> tuple[str, str]:
+    """``<out>/<task>.npz`` (``ckpt_<i>/<param path>`` float32 arrays) and ``<task>.json`` (``meta``
+    plus version, task and the stored checkpoint indices), both atomically."""
+    import io
+    arrays = {}
+    for i, params in sorted(actors.items()):
+        for path, leaf in traverse_util.flatten_dict(jax.device_get(params), sep="/").items():
+            arrays[f"ckpt_{int(i):04d}/{path}"] = np.asarray(leaf, np.float32)
+    meta = dict(meta, version=BUNDLE_VERSION, task=task, stored_checkpoints=sorted(int(i) for i in actors))
+    npz_path, json_path = bundle_paths(task, out_folder)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(npz_path, buf.getvalue())
+    atomic_write_bytes(json_path, json.dumps(meta, indent=1).encode())
+    return str(npz_path), str(json_path)
+
+
+def load_bundle(task: str, folder=None) -> Bundle:
+    """The committed bundle of ``task`` (no pickle: npz arrays checked against the actor's shapes)."""
+    npz_path, json_path = bundle_paths(task, folder)
+    for p in (npz_path, json_path):
+        if not p.is_file():
+            raise PrefMMTInputError("behaviour-policy bundle not found", file=str(p), field="task",
+                                    expected=f"a bundle made by `python -m prefmmt_jax.generate.behaviour "
+                                             f"train --task {task}`")
+    try:
+        meta = json.loads(json_path.read_text())
+    except ValueError as err:
+        raise PrefMMTInputError(f"not JSON ({err})", file=str(json_path)) from err
+    if meta.get("version") != BUNDLE_VERSION or meta.get("task") != task:
+        raise PrefMMTInputError("bundle of another version or task", file=str(json_path), field="version/task",
+                                expected=f"version {BUNDLE_VERSION}, task {task}")
+    actor = TanhGaussianPolicy(hidden_dims=tuple(meta["hidden_dims"]), action_dim=int(meta["act_dim"]))
+    template = traverse_util.flatten_dict(
+        jax.device_get(actor.init_params(jax.random.PRNGKey(0), int(meta["obs_dim"]))), sep="/")
+    actors = {}
+    with np.load(npz_path, allow_pickle=False) as z:
+        for i in meta["stored_checkpoints"]:
+            flat = {}
+            for path, leaf in template.items():
+                key = f"ckpt_{i:04d}/{path}"
+                if key not in z.files or z[key].shape != np.shape(leaf):
+                    raise PrefMMTInputError("bundle arrays do not match the actor", file=str(npz_path),
+                                            field=key, expected=f"shape {np.shape(leaf)}")
+                flat[path] = jnp.asarray(z[key])
+            actors[int(i)] = traverse_util.unflatten_dict(flat, sep="/")
+    return Bundle(task, meta, actors, _sha256(npz_path))
+
+
+# ----------------------------------------------------------------------------- rollouts
+class GroupRollout:
+    """``groups`` x ``lanes`` auto-reset lanes, one actor per group, in one compiled function."""
+
+    def __init__(self, env, hidden_dims, rebuild: RebuildPreset, episode_length: int):
+        self.groups, self.lanes, self.steps = rebuild.groups, rebuild.lanes, rebuild.steps
+        self.call_steps = min(rebuild.call_steps, rebuild.steps)
+        reset, rollout = sac.make_rollout_fn(env, tuple(hidden_dims), rebuild.lanes, self.call_steps,
+                                             episode_length)
+        self._reset = jax.jit(jax.vmap(reset))
+        self._rollout = jax.jit(jax.vmap(rollout))
+
+    def _stack(self, actors: List[Dict]):
+        return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *actors)
+
+    def _start(self, key):
+        return self._reset(jax.vmap(lambda g: jax.random.fold_in(key, g))(jnp.arange(self.groups)))
+
+    def collect(self, actors: List[Dict], modes: List[int], key) -> List[Dict[str, np.ndarray]]:
+        """Rows per group (lane after lane), ``lanes * steps`` each."""
+        params, mode = self._stack(actors), jnp.asarray(modes, jnp.int32)
+        carry, parts = self._start(key), []
+        for _ in range(-(-self.steps // self.call_steps)):
+            carry, traj = self._rollout(params, carry, mode)
+            parts.append(jax.device_get(traj))
+        out = []
+        for g in range(self.groups):
+            traj = {k: np.concatenate([p[k][g] for p in parts], axis=0)[:self.steps] for k in parts[0]
+                    if k != "episode_returns"}
+            out.append(sac.lanes_to_rows(traj))
+        return out
+
+    def first_episode_returns(self, actors, modes, key, max_steps) -> np.ndarray:
+        """[groups, lanes] returns of each lane's first episode."""
+        params, mode = self._stack(actors), jnp.asarray(modes, jnp.int32)
+
+        def flat_rollout(p, carry, m):
+            carry, traj = self._rollout(p, carry, m)
+            rets = traj["episode_returns"]                     # [G, T, L]
+            return carry, {"episode_returns": jnp.moveaxis(rets, 1, 0).reshape(rets.shape[1], -1)}
+
+        rets = sac.run_first_episodes(flat_rollout, params, self._start(key), mode, max_steps)
+        return np.asarray(rets).reshape(self.groups, self.lanes)
+
+
+def _concat(parts: List[Dict[str, np.ndarray]]) -> Dict[str, np.ndarray]:
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def rebuild_task(task: str, preset: LocomotionPreset, preset_name: str, root: str, manifest, seed: int,
+                 env_factory: Optional[Callable] = None, progress: bool = True,
+                 after_piece: Optional[Callable[[str], None]] = None, bundle_folder=None) -> Dict[str, str]:
+    """The four datasets + references of ``task`` from its bundle (no SAC); same layout and keys
+    as ``locomotion.build_task``. Pieces are hashed on the bundle's file digest and the preset."""
+    rb = preset.rebuild
+    bundle = load_bundle(task, bundle_folder)
+    meta = bundle.meta
+    _, med_key, exp_key, ref_key = locomotion.task_keys(task, seed)
+    mr_key = jax.random.fold_in(med_key, 1)
+    h_src = recipe_hash("bundle", task, preset_name, preset, seed, bundle.digest)
+    done = lambda name: after_piece(name) if after_piece is not None else None
+    state = {}
+
+    def roll() -> GroupRollout:
+        if "roll" not in state:
+            env = locomotion._env(task, preset, env_factory, None)
+            if (env.observation_size, env.action_size) != (meta["obs_dim"], meta["act_dim"]):
+                raise PrefMMTInputError("bundle dims differ from the env's", field="obs_dim/act_dim",
+                                        expected=f"{(env.observation_size, env.action_size)}")
+            state["roll"] = GroupRollout(env, meta["hidden_dims"], rb, preset.episode_length)
+        return state["roll"]
+
+    def note(kind, extra=""):
+        return (f"rebuilt from the committed SAC actors (bundle sha256 {bundle.digest[:16]}); {kind}"
+                + (f"; {extra}" if extra else ""))
+
+    def passes(actor_modes: List[tuple], key, rows: int) -> Dict[str, np.ndarray]:
+        """Rows of a list of (actor index or None, mode) per block of ``lanes * steps`` rows."""
+        r = roll()
+        block = r.lanes * r.steps
+        blocks = -(-rows // block)
+        if len(actor_modes) == 1:
+            actor_modes = actor_modes * blocks
+        out = []
+        for start in range(0, len(actor_modes), r.groups):
+            chunk = actor_modes[start:start + r.groups]
+            chunk = chunk + [chunk[-1]] * (r.groups - len(chunk))      # pad the last pass
+            actors = [bundle.actors[i if i is not None else bundle.medium_index] for i, _ in chunk]
+            got = r.collect(actors, [m for _, m in chunk], jax.random.fold_in(key, start))
+            out += got[:min(r.groups, len(actor_modes) - start)]
+        rows_out = _concat(out)
+        return {k: v[:rows] for k, v in rows_out.items()}
+
+    paths = {kind: locomotion.dataset_path(root, task, kind) for kind in locomotion.DATASETS}
+    m, e = bundle.medium_index, bundle.expert_index
+    ck = {c["index"]: c for c in meta["checkpoints"]}
+
+    def build_mr():
+        # one block per checkpoint interval up to the medium checkpoint: random, then ckpt 0..m-1
+        per = rb.lanes * rb.steps
+        interval = int(meta["checkpoints"][0]["transitions"])    # SAC transitions between checkpoints
+        if interval % per:
+            raise PrefMMTInputError(f"SAC's {interval} transitions between checkpoints are not whole "
+                                    f"blocks of lanes x steps = {per}", field="rebuild.lanes/steps",
+                                    expected=f"lanes * steps dividing {interval}")
+        reps = interval // per
+        plan = [(None, sac.MODE_UNIFORM)] * reps + [(i, sac.MODE_SAMPLE) for i in range(m) for _ in range(reps)]
+        rows = passes(plan, mr_key, len(plan) * per)
+        attrs = locomotion.base_attrs(task, "medium-replay", preset_name, seed,
+                                      f"random, then SAC checkpoints 0..{m - 1} (sampled actions)",
+                                      note("replay-like: one block per checkpoint interval"))
+        attrs.update(medium_checkpoint=m, medium_eval_return=ck[m]["eval_return"], expert_checkpoint=e,
+                     expert_eval_return=ck[e]["eval_return"], bundle_sha256=bundle.digest)
+        write_d4rl_hdf5(paths["medium-replay"], locomotion.to_d4rl(rows), attrs)
+        return {"rows": int(rows["rewards"].shape[0])}
+
+    manifest.run(f"{task}/medium-replay", recipe_hash("medium-replay", h_src), [paths["medium-replay"]], build_mr)
+    done(f"{task}/medium-replay")
+
+    for kind, index, n, key in (("medium", m, preset.medium_transitions, med_key),
+                                ("expert", e, preset.expert_transitions, exp_key)):
+        def build(kind=kind, index=index, n=n, key=key):
+            rows = passes([(index, sac.MODE_SAMPLE)], key, n)
+            rets = locomotion.episode_returns(rows)
+            attrs = locomotion.base_attrs(task, kind, preset_name, seed, f"SAC checkpoint {index} (sampled actions)",
+                                          note(f"{kind}: rollouts of the {kind} policy"))
+            attrs.update(checkpoint=index, checkpoint_eval_return=ck[index]["eval_return"],
+                         mean_episode_return=float(rets.mean()), n_episodes=int(len(rets)),
+                         bundle_sha256=bundle.digest)
+            write_d4rl_hdf5(paths[kind], locomotion.to_d4rl(rows), attrs)
+            return {"mean_episode_return": float(rets.mean()), "n_episodes": int(len(rets))}
+        manifest.run(f"{task}/{kind}", recipe_hash(kind, h_src, n), [paths[kind]], build)
+        done(f"{task}/{kind}")
+
+    def build_me():
+        rows = locomotion.stitch(load_d4rl_hdf5(paths["medium"]), load_d4rl_hdf5(paths["expert"]),
+                                 preset.medium_expert_max)
+        attrs = locomotion.base_attrs(task, "medium-expert", preset_name, seed, "medium + expert",
+                                      note("D4RL stitch: medium cut at its last terminal/timeout, then expert, capped"))
+        attrs.update(cap=preset.medium_expert_max, bundle_sha256=bundle.digest)
+        write_d4rl_hdf5(paths["medium-expert"], rows, attrs)
+
+    manifest.run(f"{task}/medium-expert", recipe_hash("medium-expert", h_src, preset.medium_transitions,
+                                                      preset.expert_transitions, preset.medium_expert_max),
+                 [paths["medium-expert"]], build_me)
+    done(f"{task}/medium-expert")
+
+    ref_path = os.path.join(root, "references", f"{task}.json")
+
+    def build_refs():
+        r = roll()
+        half = r.groups // 2
+        modes = [sac.MODE_UNIFORM] * half + [sac.MODE_DETERMINISTIC] * (r.groups - half)
+        rets = r.first_episode_returns([bundle.actors[e]] * r.groups, modes, ref_key, preset.episode_length)
+        entry = {"random": float(rets[:half].mean()), "expert": float(rets[half:].mean()),
+                 "n_episodes": int(rets[half:].size), "preset": preset_name,
+                 "episode_length": preset.episode_length, "mjx_impl": "jax", "expert_checkpoint": e,
+                 "note": "random = uniform actions; expert = the bundle's expert SAC actor, deterministic; "
+                         f"measured in our MJX env (bundle sha256 {bundle.digest[:16]})"}
+        atomic_write_bytes(ref_path, json.dumps(entry, indent=1).encode())
+        return entry
+
+    manifest.run(f"{task}/references", recipe_hash("references", h_src, preset.reference_episodes),
+                 [ref_path], build_refs)
+    done(f"{task}/references")
+    pieces = {kind: f"{task}/{kind}" for kind in locomotion.DATASETS}
+    return paths | {"references": ref_path, "pieces": pieces}
+
+
+# ----------------------------------------------------------------------------- CLI
+def main(argv=None) -> int:
+    """``python -m prefmmt_jax.generate.behaviour train --task hopper --root DIR --out DIR``: train
+    the full preset's SAC (resumable: rerun to continue), then write the task's bundle to ``--out``."""
+    import argparse
+    import sys
+
+    from prefmmt_jax.generate.presets import get_preset
+
+    p = argparse.ArgumentParser(prog="python -m prefmmt_jax.generate.behaviour",
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("train", help="train SAC (full preset) and export the task's bundle",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    t.add_argument("--task", required=True, choices=locomotion.TASKS)
+    t.add_argument("--root", required=True, help="working folder (SAC checkpoints, resume file)")
+    t.add_argument("--out", default=str(BUNDLE_DIR), help="where the bundle goes")
+    t.add_argument("--preset", default="full")
+    t.add_argument("--mjx_impl", "--mjx-impl", default="jax", choices=locomotion.MJX_IMPLS)
+    args = p.parse_args(argv)
+    try:
+        preset = get_preset(args.preset)
+        lp = preset.locomotion
+        env = locomotion._env(args.task, lp, None, locomotion.build_solver(lp, args.mjx_impl))
+        h = locomotion.sac_recipe_hash(args.task, lp, args.preset, preset.seed, args.mjx_impl)
+        resume = os.path.join(locomotion.sac_dir(args.root, args.task), f"resume_{h[:16]}.npz")
+        locomotion.train_behaviour_sac(args.task, lp, args.root, preset.seed, env, True, resume)
+        out = export_bundle(args.task, args.root, args.out, env.observation_size, env.action_size)
+    except PrefMMTInputError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps({"bundle": out}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

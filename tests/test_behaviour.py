@@ -1,0 +1,105 @@
+"""The paper preset's locomotion data: rebuilt from committed behaviour policies, identically."""
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from prefmmt_jax.data.content_hash import array_digest
+from prefmmt_jax.data.d4rl import load_d4rl_hdf5
+from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.generate import api, behaviour, locomotion
+from prefmmt_jax.generate.presets import get_preset
+from prefmmt_jax.rl.networks import TanhGaussianPolicy
+from test_generate import ACT_DIM, ENV_FACTORY, OBS_DIM
+
+PRESET = get_preset("test-rebuild")
+INTERVAL = 800            # SAC transitions between checkpoints in the bundle (2 blocks of 4 x 100)
+
+
+def _bundle(folder, scale=1.0):
+    hidden = PRESET.locomotion.sac.hidden_dims
+    actor = TanhGaussianPolicy(hidden_dims=hidden, action_dim=ACT_DIM)
+    actors = {i: jax.tree_util.tree_map(lambda x: x * scale, actor.init_params(jax.random.PRNGKey(i), OBS_DIM))
+              for i in (0, 1, 3)}
+    meta = {"obs_dim": OBS_DIM, "act_dim": ACT_DIM, "hidden_dims": list(hidden), "medium_index": 1,
+            "expert_index": 3, "expert_rule": "best", "sac_config": {},
+            "checkpoints": [{"index": i, "env_steps": (i + 1) * 200, "transitions": (i + 1) * INTERVAL,
+                             "updates": 0, "eval_return": float(10 * i), "train_seconds": None}
+                            for i in range(4)]}
+    return behaviour.write_bundle("hopper", actors, meta, folder)
+
+
+def _build(cache, bundles):
+    return api.build("test-rebuild", ["hopper-medium-replay", "hopper-medium-expert"], cache, progress=False,
+                     env_factory=ENV_FACTORY, bundle_folder=bundles)
+
+
+def _digest(results):
+    out = {}
+    for task in ("hopper-medium-replay", "hopper-medium-expert"):
+        raw = load_d4rl_hdf5(results[task]["hdf5"])
+        out[task] = array_digest({k: v for k, v in raw.items() if k != "attrs"})
+        out[task + "/labels"] = array_digest(dict(np.load(results[task]["labels"]["synthetic"]["npz"])))
+    return out
+
+
+@pytest.fixture(scope="module")
+def rebuilt(tmp_path_factory):
+    bundles = tmp_path_factory.mktemp("bundles")
+    _bundle(bundles)
+    first = _build(tmp_path_factory.mktemp("a"), bundles)
+    second = _build(tmp_path_factory.mktemp("b"), bundles)
+    return {"bundles": bundles, "first": first, "second": second}
+
+
+def test_two_rebuilds_give_the_same_arrays_and_labels(rebuilt):
+    assert _digest(rebuilt["first"]) == _digest(rebuilt["second"])
+
+
+def test_medium_replay_is_random_then_each_checkpoint_in_turn(rebuilt):
+    raw = load_d4rl_hdf5(rebuilt["first"]["hopper-medium-replay"]["hdf5"])
+    # medium = checkpoint 1: a random block, then checkpoint 0's block, INTERVAL rows each
+    assert raw["rewards"].shape[0] == 2 * INTERVAL
+    uniform_logp = -ACT_DIM * np.log(2.0)
+    logp = raw["infos/action_log_probs"]
+    np.testing.assert_allclose(logp[:INTERVAL], uniform_logp, rtol=1e-6)
+    assert not np.allclose(logp[INTERVAL:], uniform_logp)
+    assert raw["attrs"]["medium_checkpoint"] == 1 and raw["attrs"]["expert_checkpoint"] == 3
+    # lanes are whole: every lane's last row ends an episode (terminal or timeout)
+    lane_ends = np.arange(1, 2 * INTERVAL // 100 + 1) * 100 - 1
+    assert np.all(raw["terminals"][lane_ends] | raw["timeouts"][lane_ends])
+
+
+def test_expert_data_come_from_the_expert_actor(rebuilt):
+    root = rebuilt["first"]["hopper-medium-expert"]["root"]
+    expert = load_d4rl_hdf5(locomotion.dataset_path(root, "hopper", "expert"))
+    medium = load_d4rl_hdf5(locomotion.dataset_path(root, "hopper", "medium"))
+    assert expert["attrs"]["checkpoint"] == 3 and medium["attrs"]["checkpoint"] == 1
+    bundle = behaviour.load_bundle("hopper", rebuilt["bundles"])
+    actor = TanhGaussianPolicy(hidden_dims=PRESET.locomotion.sac.hidden_dims, action_dim=ACT_DIM)
+    obs, act = expert["observations"][:50], expert["actions"][:50]
+    lp_expert = np.asarray(actor.log_prob(bundle.actors[3], obs, act))
+    np.testing.assert_allclose(lp_expert, expert["infos/action_log_probs"][:50], rtol=1e-4, atol=1e-4)
+    lp_medium = np.asarray(actor.log_prob(bundle.actors[1], obs, act))
+    assert not np.allclose(lp_medium, expert["infos/action_log_probs"][:50], atol=1e-2)
+
+
+def test_another_bundle_rebuilds_other_data(rebuilt, tmp_path):
+    _bundle(tmp_path / "bundles", scale=0.5)
+    other = _build(tmp_path / "cache", tmp_path / "bundles")
+    a, b = _digest(rebuilt["first"]), _digest(other)
+    assert a["hopper-medium-replay"] != b["hopper-medium-replay"]
+
+
+def test_bundle_of_other_shapes_is_refused(tmp_path):
+    npz, meta_path = _bundle(tmp_path)
+    meta = json.loads(open(meta_path).read())
+    meta["hidden_dims"] = [7, 7]
+    with open(meta_path, "w") as f:
+        json.dump(meta, f)
+    with pytest.raises(PrefMMTInputError, match="do not match the actor"):
+        behaviour.load_bundle("hopper", tmp_path)
+    with pytest.raises(PrefMMTInputError, match="bundle not found"):
+        behaviour.load_bundle("walker2d", tmp_path)
