@@ -31,34 +31,36 @@ Labels (same pairs for every teacher, PT's layout + our npz, like ``generate/pre
   target: score = path_distance(first xy) - path_distance(last xy) (metres along the BFS path,
   endpoints only) + 4 * reached (the target was reached in the clip); ties within 0.5 m; 5% of
   decided labels flipped. Marked ``synthetic`` in the metadata.
+
+  antmaze_policy.py   the goal reacher, its SAC training, the planner-driven collection loop
+  antmaze_teacher.py  the maze teacher's scores
+  antmaze.py          presets, the dataset and label files, the cache entry point; re-exports both
 """
 from __future__ import annotations
 
 import dataclasses
 import os
 import time
-from typing import Any, Callable, Dict, Mapping, Optional, Tuple
+from typing import Any, Dict, Mapping, Optional, Tuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from prefmmt_jax.data.d4rl import load_d4rl_hdf5, qlearning_dataset, write_d4rl_hdf5
 from prefmmt_jax.data.labels import PreferenceLabels, save_labels, write_pt_labels
 from prefmmt_jax.data.queries import sample_query_pairs
 from prefmmt_jax.data.teacher import scripted_labels
-from prefmmt_jax.envs.antmaze import AntMazeConfig, AntMazeEnv, GOAL_THRESHOLD, TORQUE_LIMIT
-from prefmmt_jax.envs.base import Env, EnvState, as_float
-from prefmmt_jax.envs.maze import Maze, MazeArrays
+from prefmmt_jax.envs.antmaze import AntMazeConfig, AntMazeEnv, GOAL_THRESHOLD
 from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.generate.antmaze_policy import (GOAL_CLIP, POLICY_OBS_SIZE, GoalReachingAnt,  # noqa: F401
+                                                 collection_env, initial_states, make_collect_fn,
+                                                 make_controller, policy_obs, train_low_level)
+from prefmmt_jax.generate.antmaze_teacher import MazeTeacher, maze_progress_scores, path_distance
 from prefmmt_jax.paths import preset_root
-from prefmmt_jax.rl.networks import TanhGaussianPolicy
 from prefmmt_jax.rl.sac import SACConfig, SACHparams
 
 TASKS = ("antmaze-medium-play", "antmaze-medium-diverse", "antmaze-large-play", "antmaze-large-diverse")
 QUERY_LEN = 100
-POLICY_OBS_SIZE = 29          # ant obs without xy (27) + clipped goal vector (2)
-GOAL_CLIP = 5.0
 RECIPE_VERSION = "2"   # 2: AntMaze walls = one box per cell + exact broad phase
 
 
@@ -145,160 +147,8 @@ def parse_task(task: str) -> Tuple[str, str]:
 
 
 # --------------------------------------------------------------------------------------------
-# Low-level goal-reaching policy
+# Dataset
 # --------------------------------------------------------------------------------------------
-
-def policy_obs(obs: jax.Array, target_xy: jax.Array) -> jax.Array:
-    """What the goal reacher sees: ant obs without xy + the target vector clipped to norm 5."""
-    vec = target_xy - obs[..., :2]
-    norm = jnp.linalg.norm(vec, axis=-1, keepdims=True)
-    vec = vec * jnp.minimum(1.0, GOAL_CLIP / jnp.maximum(norm, 1e-6))
-    return jnp.concatenate([obs[..., 2:], vec], axis=-1)
-
-
-class GoalReachingAnt(Env):
-    """The AntMaze ant on an open floor with goals in a disk of radius 10 around it (D4RL's
-    low-level training task). Reward = progress toward the goal / dt + 1 on reaching it, after
-    which a new goal is drawn; episodes end if the torso drops below 0.3 m (flipped)."""
-
-    def __init__(self, physics: Optional[Dict[str, Any]] = None, goal_radius: float = 10.0,
-                 episode_length: int = 200):
-        self.inner = AntMazeEnv(AntMazeConfig(maze="medium", walls="none", eval_mode=False, **(physics or {})))
-        self.goal_radius = float(goal_radius)
-        self._episode_length = int(episode_length)
-
-    @property
-    def observation_size(self) -> int:
-        return POLICY_OBS_SIZE
-
-    @property
-    def action_size(self) -> int:
-        return 8
-
-    @property
-    def episode_length(self) -> int:
-        return self._episode_length
-
-    def _disk_goal(self, key, centre):
-        angle_key, radius_key = jax.random.split(key)
-        theta = 2 * jnp.pi * jax.random.uniform(angle_key)
-        radius = self.goal_radius * jax.random.uniform(radius_key)
-        return centre + radius * jnp.stack([jnp.cos(theta), jnp.sin(theta)])
-
-    def reset(self, key):
-        inner_key, goal_key = jax.random.split(key)
-        s = self.inner.reset(inner_key)
-        goal = self._disk_goal(goal_key, s.obs[:2])
-        info = {**s.info, "goal": goal}
-        dist = jnp.linalg.norm(s.obs[:2] - goal)
-        metrics = {"goal_distance": dist, "reached": (dist <= GOAL_THRESHOLD).astype(jnp.float32)}
-        return s.replace(obs=policy_obs(s.obs, goal), info=info, metrics=metrics)
-
-    def step(self, state, action):
-        data0 = state.pipeline_state
-        goal = state.info["goal"]
-        dist0 = jnp.linalg.norm(data0.qpos[:2] - goal)
-        data = self.inner.pipeline_step(data0, TORQUE_LIMIT * jnp.clip(as_float(action), -1, 1))
-        dist1 = jnp.linalg.norm(data.qpos[:2] - goal)
-        reached = dist1 <= GOAL_THRESHOLD
-        rng, goal_key = jax.random.split(state.info["rng"])
-        new_goal = jnp.where(reached, self._disk_goal(goal_key, data.qpos[:2]), goal)
-        reward = (dist0 - dist1) / self.inner.dt + reached.astype(jnp.float32)
-        done = (data.qpos[2] < 0.3).astype(jnp.float32)
-        raw_obs = jnp.concatenate([data.qpos[:15], data.qvel[:14]])
-        info = {**self.inner.next_info(state.info), "goal": new_goal, "rng": rng}
-        metrics = {"goal_distance": dist1, "reached": reached.astype(jnp.float32)}
-        return state.replace(pipeline_state=data, obs=policy_obs(raw_obs, new_goal), reward=reward,
-                             done=done, metrics=metrics, info=info)
-
-
-def train_low_level(preset: AntMazePreset, key: jax.Array, out_dir: Optional[str] = None,
-                    progress: bool = True):
-    """SAC on ``GoalReachingAnt``; returns (actor params, record dict)."""
-    from prefmmt_jax.rl import sac as sac_lib
-
-    env = GoalReachingAnt(physics=preset.physics(), episode_length=preset.goal_episode_length)
-    checkpoint_every = max(1, preset.sac_chunks // 4)
-    state, records, _ = sac_lib.train_sac(env, preset.sac, preset.sac_hparams, key, n_chunks=preset.sac_chunks,
-                                          checkpoint_every=checkpoint_every, checkpoint_dir=out_dir,
-                                          progress=progress, desc="antmaze goal reacher")
-    best = max(records, key=lambda r: r.eval_return)
-    params = state.actor_params
-    if out_dir is not None and best.path is not None:
-        params = sac_lib.load_actor_params(best.path, POLICY_OBS_SIZE, 8, preset.sac.hidden_dims)
-    return params, {"eval_return": best.eval_return, "transitions": records[-1].transitions,
-                    "checkpoint": best.path}
-
-
-def make_controller(preset: AntMazePreset, actor_params=None) -> Callable[[Any, jax.Array, jax.Array, jax.Array], jax.Array]:
-    """``act(params, obs29, waypoint_xy, key) -> action``: the deterministic goal reacher, or uniform
-    random actions for ``controller='random'`` (params ignored)."""
-    if preset.controller == "random":
-        return lambda params, obs, wp, key: jax.random.uniform(key, (8,), minval=-1.0, maxval=1.0)
-    actor = TanhGaussianPolicy(hidden_dims=tuple(preset.sac.hidden_dims), action_dim=8)
-
-    def act(params, obs, wp, key):
-        mean, _ = actor.dist_params(params, policy_obs(obs, wp)[None])
-        return jnp.tanh(mean[0])
-
-    return act
-
-
-# --------------------------------------------------------------------------------------------
-# Collection
-# --------------------------------------------------------------------------------------------
-
-def collection_env(maze: str, kind: str, preset: AntMazePreset) -> AntMazeEnv:
-    return AntMazeEnv(AntMazeConfig(
-        maze=maze, eval_mode=False, reward_type="sparse",
-        start="free_not_goal" if kind == "play" else "free",
-        goal_cells="generation" if kind == "play" else "free",
-        episode_length=preset.episode_length, **preset.physics()))
-
-
-def make_collect_fn(env: AntMazeEnv, act: Callable, preset: AntMazePreset):
-    """A jitted ``collect(params, states, keys) -> (states, rows)`` of ``chunk_steps`` steps on all lanes.
-
-    Lanes auto-reset (new start and goal) every ``episode_length`` steps; rows hold obs, action,
-    commanded goal, qpos/qvel (before the step), next xy and the timeout flag."""
-    planner = MazeArrays(env.gen_maze, cell_rule="d4rl")
-    limit = preset.episode_length
-    noise_std = preset.action_noise
-
-    def lane_step(params, state: EnvState, key):
-        wp_key, act_key, noise_key, reset_key = jax.random.split(key, 4)
-        # A lane whose episode is over (or the placeholder of `initial_states`) starts a new one here,
-        # so the first collect call needs no separately compiled reset.
-        fresh = env.reset(reset_key)
-        over = state.info["steps"] >= limit
-        state = jax.tree_util.tree_map(lambda a, b: jnp.where(over, a, b), fresh, state)
-        xy = state.pipeline_state.qpos[:2]
-        goal = state.info["goal"]
-        waypoint = planner.waypoint(xy, goal, jax.random.uniform(wp_key, (2,), maxval=0.25 * planner.scaling))
-        action = act(params, state.obs, waypoint, act_key)
-        action = jnp.clip(action + noise_std * jax.random.normal(noise_key, (8,)), -1.0, 1.0)
-        nxt = env.step(state, action)
-        row = {"observations": state.obs, "actions": action, "infos/goal": goal,
-               "infos/qpos": state.pipeline_state.qpos, "infos/qvel": state.pipeline_state.qvel,
-               "next_observations": nxt.obs, "timeouts": nxt.info["steps"] >= limit}
-        return nxt, row
-
-    def collect(params, states, key):
-        def body(carry, step_key):
-            lane_keys = jax.random.split(step_key, preset.n_lanes)
-            return jax.vmap(lane_step, in_axes=(None, 0, 0))(params, carry, lane_keys)
-
-        return jax.lax.scan(body, states, jax.random.split(key, preset.chunk_steps))
-
-    return jax.jit(collect)
-
-
-def initial_states(env: AntMazeEnv, n_lanes: int, episode_length: int) -> EnvState:
-    """Placeholder lane states (zeros, step counter at the limit): the first collect step resets them."""
-    shapes = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
-    zeros = jax.tree_util.tree_map(lambda x: jnp.zeros((n_lanes,) + x.shape, x.dtype), shapes)
-    return zeros.replace(info={**zeros.info, "steps": jnp.full((n_lanes,), episode_length, jnp.int32)})
-
 
 def relabel(rows: Mapping[str, np.ndarray], target: np.ndarray) -> Dict[str, np.ndarray]:
     """D4RL's relabel: reward = terminal = (||next_xy - target|| <= 0.5)."""
@@ -353,39 +203,6 @@ def reference_returns() -> Dict[str, float]:
 # --------------------------------------------------------------------------------------------
 # Labels
 # --------------------------------------------------------------------------------------------
-
-@dataclasses.dataclass(frozen=True)
-class MazeTeacher:
-    reach_bonus: float = 4.0       # reaching the target is worth one cell of progress
-    tie_band: float = 0.5          # half a metre along the corridor is not visible
-    error_rate: float = 0.05
-
-
-def path_distance(maze: Maze, xy: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """Metres from each xy to ``target`` along the maze: straight line inside the target's cell, else
-    BFS cells between the two cells x 4 + the offset from the own cell's centre (unreachable cells
-    count as farther than any reachable one)."""
-    rows, cols = maze.xy_to_cell(xy[:, 0], xy[:, 1])
-    rows = np.clip(rows, 0, maze.n_rows - 1)
-    cols = np.clip(cols, 0, maze.n_cols - 1)
-    t_row, t_col = (int(v) for v in maze.xy_to_cell(target[0], target[1]))
-    cells = maze.distance_table[:, :, t_row, t_col].astype(np.float64)
-    big = cells.max() + 2
-    cells = np.where(cells < 0, big, cells)
-    centre = np.stack(maze.cell_to_xy(rows, cols), axis=1)
-    n_cells = cells[rows, cols]
-    return np.where(n_cells == 0, np.linalg.norm(xy - target[None], axis=1),
-                    n_cells * maze.scaling + np.linalg.norm(xy - centre, axis=1))
-
-
-def maze_progress_scores(xys: np.ndarray, rewards: np.ndarray, starts: np.ndarray, query_len: int,
-                         maze: Maze, target: np.ndarray, teacher: MazeTeacher = MazeTeacher()) -> np.ndarray:
-    first = xys[starts]
-    last = xys[starts + query_len - 1]
-    progress = path_distance(maze, first, target) - path_distance(maze, last, target)
-    window = starts[:, None] + np.arange(query_len)[None]
-    reached = (rewards[window] > 0).any(axis=1).astype(np.float64)
-    return progress + teacher.reach_bonus * reached
 
 
 def build_antmaze_labels(dataset_path: str, task_id: str, labels_root: str, n_pairs: int, query_len: int,

@@ -5,7 +5,8 @@
   cpl.py       Contrastive Preference Learning straight from preference pairs
   relabel.py   PT's windowed relabelling of every transition and PT's reward normalisation
   replay.py    device-resident datasets and on-device minibatch sampling
-  sac.py       SAC (online, MJX envs)
+  sac.py       SAC (online, MJX envs): `train_sac` and every public name of sac_learner.py (configs,
+               update, fused chunk), sac_rollout.py (rollouts, evaluation) and sac_checkpoint.py (files)
 
 Submodules are imported on use (`from prefmmt_jax.rl import iql`), so importing this package is cheap.
 """

@@ -1,0 +1,143 @@
+"""SAC's rollouts: one compiled function collects datasets, evaluates and measures the random /
+expert references; the replay buffer exported as D4RL rows."""
+from __future__ import annotations
+
+from typing import Dict, Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from prefmmt_jax.envs.base import Env, EnvState
+from prefmmt_jax.envs.wrappers import AutoReset, EpisodeLimit, VmapWrapper
+from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.rl.networks import TanhGaussianPolicy
+from prefmmt_jax.rl.sac_learner import ReplayBuffer, SACConfig, behaviour_action, lane_physics
+
+# Policy modes of `make_rollout_fn` (traced, so one compiled rollout serves all three).
+MODE_SAMPLE, MODE_DETERMINISTIC, MODE_UNIFORM = 0, 1, 2
+
+
+@struct.dataclass
+class RolloutCarry:
+    env_state: EnvState
+    episode_return: jax.Array   # [n_envs]
+    rng: jax.Array
+
+
+def make_rollout_fn(env: Env, hidden_dims: Tuple[int, ...], n_envs: int, n_steps: int,
+                    episode_length: Optional[int] = None):
+    """Returns ``(reset, rollout)``.
+
+    ``reset(key) -> RolloutCarry``; ``rollout(actor_params, carry, mode) -> (carry, traj)`` runs
+    ``n_steps`` steps in ``n_envs`` auto-reset lanes; ``mode`` (traced int) picks the behaviour:
+    ``MODE_SAMPLE`` (SAC's sampled action, as D4RL's collectors), ``MODE_DETERMINISTIC``
+    (tanh(mean), evaluation) or ``MODE_UNIFORM`` (uniform random actions). ``traj`` holds
+    [n_steps, n_envs] arrays: observations, actions, rewards, next_observations, terminals,
+    timeouts, log_probs, qpos, qvel, and ``episode_returns`` (the return of an episode at the row
+    where it ended, else NaN)."""
+    actor = TanhGaussianPolicy(hidden_dims=tuple(hidden_dims), action_dim=env.action_size)
+    benv = VmapWrapper(AutoReset(EpisodeLimit(env, episode_length)), batch_size=n_envs)
+
+    def reset(key):
+        return RolloutCarry(benv.reset(key), jnp.zeros((n_envs,), jnp.float32), jax.random.fold_in(key, 1))
+
+    def one_step(params, mode, carry: RolloutCarry, _):
+        rng, act_key = jax.random.split(carry.rng)
+        es = carry.env_state
+        act, logp = behaviour_action(actor, params, es.obs, act_key, mode == MODE_UNIFORM)
+        det = actor.deterministic(params, es.obs)
+        is_det = mode == MODE_DETERMINISTIC
+        act = jnp.where(is_det, det, act)
+        logp = jnp.where(is_det, actor.log_prob(params, es.obs, det), logp)
+        nxt = benv.step(es, act)
+        qpos, qvel = lane_physics(es)
+        ended = jnp.logical_or(nxt.done > 0, nxt.truncated > 0)
+        ep_ret = carry.episode_return + nxt.reward
+        row = {"observations": es.obs, "actions": act, "rewards": nxt.reward,
+               "next_observations": nxt.info["final_obs"], "terminals": nxt.done > 0,
+               "timeouts": nxt.truncated > 0, "log_probs": logp, "qpos": qpos, "qvel": qvel,
+               "episode_returns": jnp.where(ended, ep_ret, jnp.nan)}
+        return RolloutCarry(nxt, jnp.where(ended, 0.0, ep_ret), rng), row
+
+    def rollout(params, carry, mode):
+        return jax.lax.scan(lambda c, x: one_step(params, mode, c, x), carry, None, length=n_steps)
+
+    return jax.jit(reset), jax.jit(rollout)
+
+
+def lanes_to_rows(traj: Dict[str, np.ndarray], mark_last_timeout: bool = True) -> Dict[str, np.ndarray]:
+    """[T, n_envs, ...] lane streams -> D4RL rows [n_envs*T, ...], lane after lane.
+
+    With ``mark_last_timeout`` each lane's last row gets ``timeouts = True`` unless it is already
+    an episode end: the episode was cut by the end of collection, and the flag keeps the next
+    lane's first row from being read as its continuation (qlearning_dataset drops that row)."""
+    out = {}
+    for k, v in traj.items():
+        v = np.asarray(v)
+        out[k] = np.array(np.swapaxes(v, 0, 1).reshape((-1,) + v.shape[2:]))  # a writable copy
+    if mark_last_timeout and "timeouts" in out:
+        t = traj["timeouts"].shape[0]
+        last = np.arange(1, traj["timeouts"].shape[1] + 1) * t - 1
+        out["timeouts"][last] |= ~out["terminals"][last]
+    return out
+
+
+def export_buffer(buffer: ReplayBuffer, rows: Optional[int] = None) -> Dict[str, np.ndarray]:
+    """The first ``rows`` buffer rows (default: all written) as D4RL rows, lane after lane.
+
+    Raises if any of those rows has been overwritten by the ring."""
+    written = int(buffer.rows_written)
+    capacity = int(buffer.rewards.shape[0])
+    rows = written if rows is None else int(rows)
+    if rows < 1 or rows > written:
+        raise PrefMMTInputError(f"cannot export {rows} rows: {written} were written", field="rows",
+                                expected=f"1..{written}")
+    if written > capacity:
+        raise PrefMMTInputError(
+            f"the replay buffer wrapped ({written} rows written into {capacity}); the oldest rows are lost",
+            field="buffer_rows", expected=f">= {written} rows to export the whole history")
+    names = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts",
+             "log_probs", "qpos", "qvel")
+    traj = {k: np.asarray(getattr(buffer, k)[:rows]) for k in names}
+    return lanes_to_rows(traj)
+
+
+def make_evaluator(env: Env, config: SACConfig, n_episodes: int, key: jax.Array, rollout_fns=None,
+                   chunk_steps: int = 100):
+    """``evaluate(actor_params) -> np.ndarray`` of ``n_episodes`` deterministic episode returns.
+
+    One lane per episode; each lane's first finished episode is its evaluation episode. Uses the
+    rollout function (compiled once; pass ``rollout_fns`` from ``make_rollout_fn`` with
+    ``n_episodes`` lanes to share it), called chunk by chunk until every lane has ended
+    (``run_first_episodes``), so a policy that falls early is evaluated in a few chunks."""
+    length = config.episode_length or env.episode_length
+    if rollout_fns is None:
+        rollout_fns = make_rollout_fn(env, config.hidden_dims, n_episodes, min(chunk_steps, length),
+                                      config.episode_length)
+    reset, rollout = rollout_fns
+
+    def evaluate(actor_params):
+        return run_first_episodes(rollout, actor_params, reset(key), MODE_DETERMINISTIC, length)
+
+    return evaluate
+
+
+def run_first_episodes(rollout, actor_params, carry, mode: int, max_steps: int) -> np.ndarray:
+    """Per lane, the return of its first finished episode: calls the compiled ``rollout`` chunk
+    until every lane has ended one, at most ``max_steps`` steps. Same numbers as one rollout of
+    ``max_steps`` steps (the carry threads the RNG), without simulating past the last end."""
+    first = None
+    steps = 0
+    while steps < max_steps:
+        carry, traj = rollout(actor_params, carry, jnp.int32(mode))
+        rets = np.asarray(traj["episode_returns"])[:max_steps - steps]
+        steps += rets.shape[0]
+        ended = ~np.isnan(rets)
+        chunk_first = np.where(ended.any(axis=0), rets[ended.argmax(axis=0), np.arange(rets.shape[1])], np.nan)
+        first = chunk_first if first is None else np.where(np.isnan(first), chunk_first, first)
+        if not np.isnan(first).any():
+            return first
+    raise PrefMMTInputError(f"an evaluation lane finished no episode in {max_steps} steps", field="n_steps",
+                            expected=">= the episode length")
