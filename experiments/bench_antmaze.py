@@ -39,11 +39,11 @@ VARIANTS = {
     "optimised": {"walls": "cells", "contacts": "restricted"},      # the defaults (line search 8)
     "naive": {"walls": "naive", "contacts": "all", "solver": {"ls_iterations": None}},  # + the XML's 50
 }
-# Other levers (not the defaults): long merged boxes without a broad phase (session 2's default),
+# Other levers (not the defaults): long merged boxes without a broad phase (the default before 6b4e8bf),
 # fewer solver iterations (changes the physics a little), Euler at 4x the frames, contact caps.
 EXTRA_VARIANTS = {
     "merged": {"walls": "merged", "contacts": "restricted"},
-    "cells+ls50": {"walls": "cells", "contacts": "restricted", "solver": {"ls_iterations": None}},  # session 4's default
+    "cells+ls50": {"walls": "cells", "contacts": "restricted", "solver": {"ls_iterations": None}},  # the default before 7c3ddd9
     "cells+it4": {"walls": "cells", "contacts": "restricted", "solver": {"iterations": 4, "ls_iterations": 8}},
     "cells+euler": {"walls": "cells", "contacts": "restricted", "integrator": "euler"},
     "optimised+cap32": {"walls": "cells", "contacts": "restricted", "max_contact_points": 32},

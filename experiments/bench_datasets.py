@@ -6,7 +6,7 @@
     python experiments/bench_datasets.py --out DIR        # keep the data (default: a temp dir)
     python experiments/bench_datasets.py --mjx-impl warp  # locomotion data on MJX's Warp backend
 
-A build longer than one device call resumes: run it again with the same ``--out`` (SAC goes on
+A killed or time-limited build resumes: run it again with the same ``--out`` (SAC goes on
 from its last checkpoint). Each call is logged in ``<out>/<preset>/bench_calls.json``; the build's
 wall-clock is their sum (each call's compiles included). SAC's curve per task (eval return against
 transitions and training seconds) comes from the build's own checkpoints.
@@ -75,7 +75,7 @@ def rollout_throughput(task: str, preset, n_steps: int, mjx_impl: str = "jax"):
 
 
 def _calls_log(path: str, entry=None):
-    """The build's calls so far (a build longer than one device call spans several)."""
+    """The build's calls so far (a resumed build spans several)."""
     calls = json.load(open(path)) if os.path.exists(path) else []
     if entry is not None:
         calls.append(entry)
@@ -146,7 +146,7 @@ def main(argv=None):
     def stop(signum, frame):
         # `timeout` sends SIGTERM: log this call, then leave at once. Raising instead would unwind
         # through whatever C frame is running; inside a Warp FFI callback that crashed the process
-        # before the log was written (session 9). SAC resumes from its last checkpoint's file.
+        # before the log was written (H100, 2026-12-13). SAC resumes from its last checkpoint's file.
         log_call(False)
         os._exit(128 + signum)
 

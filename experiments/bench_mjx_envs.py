@@ -17,8 +17,8 @@ switches RK4 -> Euler (4x fewer force evaluations, but CHANGES the physics: not 
 Usage (GPU): ``python experiments/bench_mjx_envs.py`` (lean plan, both envs, ~10 compiles);
 ``--plan full`` sweeps every preset at every batch size; ``--quick`` is a tiny CPU smoke run;
 ``--metaworld`` measures SyncVectorEnv vs AsyncVectorEnv for the CPU MetaWorld batch.
-``--impl jax warp`` adds scan rows on MJX's Warp backend (needs the ``warp-lang`` package, absent on
-the GPU image); the naive baseline always runs on the JAX backend.
+``--impl jax warp`` adds scan rows on MJX's Warp backend (needs the ``warp-lang`` package: the
+``warp`` extra); the naive baseline always runs on the JAX backend.
 Prints one JSON line at the end.
 """
 from __future__ import annotations

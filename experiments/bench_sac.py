@@ -11,7 +11,7 @@ line search (Warp stops it early) and a contact buffer for the widest batch the 
 Prints one JSON line at the end: per task {seconds_to_target, best_eval_return, curve, finished,
 fused_env_steps_per_s, baseline_env_steps_per_s, speedup, updates_per_s, ...}.
 
-SAC to expert may outlast one device call: ``--resume-dir D --max-seconds S`` stops cleanly after
+SAC to expert can be run in parts: ``--resume-dir D --max-seconds S`` stops cleanly after
 S seconds and a later call with the same D goes on from the last checkpoint (same numbers).
 """
 from __future__ import annotations
@@ -76,7 +76,7 @@ def time_to_target(env, task, preset, key, max_chunks, target, resume_path=None,
     """SAC with the preset's config until the eval return reaches ``target`` (or ``max_chunks``).
 
     With ``resume_path`` the run continues a killed or time-limited one (``train_sac``'s resume
-    file), so a run longer than one device call is measured over several; ``train_seconds`` then
+    file), so a run can be measured over several calls; ``train_seconds`` then
     adds up the calls (each call's compile included). ``deadline`` (perf_counter seconds) stops
     after the first checkpoint past it."""
     cfg = dataclasses.replace(preset.sac, episode_length=preset.episode_length)

@@ -12,13 +12,13 @@ What matches D4RL (``d4rl_facts.md`` section 5):
 
 What differs, and why:
 * Walls: one box per wall cell, as D4RL builds them, but MJX's broad phase (``max_geom_pairs``)
-  keeps only the 4 x 12 ant-wall pairs nearest by bounding sphere, a budget proven exact in
+  keeps only the 4 x 12 ant-wall pairs nearest by bounding sphere, a pair count proven exact in
   ``exact_broad_phase_pairs`` (``walls="cells"``, the default); and the only contact pairs are
   ant-floor and ant-walls (``contacts="restricted"``: D4RL's ant already had no self collisions).
   MJX runs the narrow phase on every candidate pair every step, so this is what makes walls cheap:
   on an H100 at 1024 envs, 6.1x (medium) / 5.8x (large) the env-steps/s of the one-box-per-cell,
   every-pair baseline (``walls="naive"`` + ``contacts="all"``); ``walls="merged"`` (13 / 16 long boxes
-  instead of 38 / 62, every pair checked) was session 2's lever and is about half as fast on CPU.
+  instead of 38 / 62, every pair checked) was the default before 6b4e8bf and is about half as fast on CPU.
 * MJX has RK4 (``integrator="rk4"``, the default, as D4RL); ``integrator="euler"`` with a 4x
   smaller timestep and 4x the frames is offered as a same-cost alternative. MJX's contact solver
   is not MuJoCo 1.5's (mujoco-py), so trajectories are not bit-identical to D4RL's.
@@ -109,7 +109,7 @@ def build_mj_model(maze: Maze, walls: str = "cells", contacts: str = "restricted
                    max_contact_points: Optional[int] = None, integrator: str = "rk4") -> mujoco.MjModel:
     """The ant + maze ``MjModel``: D4RL's ant with wall boxes added to the world body."""
     if walls == "cells" and contacts == "all":
-        # the broad phase's pair budget is per collision function, and ant self-collision pairs
+        # the broad phase's pair limit is per collision function, and ant self-collision pairs
         # (capsule-capsule) are not bounded by the wall lattice
         raise PrefMMTInputError("walls='cells' needs ant-only contacts", field="contacts",
                                 expected="'restricted' or 'feet_and_torso' with walls='cells'")

@@ -13,7 +13,7 @@ Recipe (D4RL ``scripts/generation/mujoco``, see d4rl_facts §4):
 Rollouts run ``rollout_envs`` auto-reset lanes; rows are stored lane after lane, ``timeouts`` at
 the time limit (1000) and ``terminals`` on falls, plus ``next_observations``, ``infos/qpos``,
 ``infos/qvel`` and ``infos/action_log_probs``. A lane's last row is marked as a timeout (the
-collection budget truncates that episode), so episodes never run into each other.
+end of collection truncates that episode), so episodes never run into each other.
 Files are named like D4RL's (``hopper-medium-replay-v2.hdf5``) so PT's ``--env`` ids map onto
 them, but they are OUR data (attrs ``synthetic = True``, ``source = prefmmt_jax``).
 """

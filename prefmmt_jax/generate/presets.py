@@ -38,7 +38,7 @@ class LocomotionPreset:
     episode_length: int = 1000    # D4RL's time limit (kept in every preset)
     medium_fraction: float = 1.0 / 3.0   # medium = checkpoint closest to this x the expert's eval return
     # which checkpoint is the expert: "final" (D4RL's "fully trained" policy, read literally) or
-    # "best" (highest eval return). Full-length SAC on hopper oscillates (session 9, H100: final
+    # "best" (highest eval return). Full-length SAC on hopper oscillates (H100, 2026-12-13, 7834729: final
     # 1271 against a best of 3263), so the full preset takes the best one. Left out of the recipe
     # hash at its default, so caches made before the field existed stay valid.
     expert_checkpoint: str = dataclasses.field(default="final", metadata={"recipe_omit_default": True})
@@ -169,7 +169,7 @@ def _jsonable(obj: Any) -> Any:
 
 def recipe_dict(*parts: Any) -> Dict[str, Any]:
     # The MJX solver defaults shape every simulated piece without appearing in its preset, so a
-    # change of them (session 6: line search 8) must rebuild cached data.
+    # change of them (7c3ddd9: line search 8) must rebuild cached data.
     # `warp_lanes` only sizes a Warp-backend buffer (the default backend is JAX), so it stays out.
     solver = {k: v for k, v in _jsonable(MjxSolverConfig()).items() if k != "warp_lanes"}
     return {"version": RECIPE_VERSION, "mjx_solver_defaults": solver, "parts": [_jsonable(p) for p in parts]}

@@ -77,7 +77,7 @@ def train_sac(env: Env, config: SACConfig, hparams: SACHparams, key: jax.Array, 
     of the state). The file is kept after the last chunk; the caller removes it once it has stored
     what it needs. A file of another run (config, hparams, key, chunk counts) is refused.
     ``stop_when(record)`` returning True ends the run after that checkpoint (a target return, a
-    time budget); a resumed call goes on from there.
+    time limit); a resumed call goes on from there.
 
     Returns (final state, checkpoint records, per-chunk metrics)."""
     from tqdm.auto import tqdm

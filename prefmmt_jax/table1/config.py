@@ -215,9 +215,9 @@ class Table1Config:
         return fp
 
 
-# One locomotion and one MetaWorld task. button-press, because at the quick budget (2000 IQL updates)
-# drawer-open stayed at 0 % success for every column (session 3), which tells a reader nothing;
-# button-press spreads the columns (0 to 100 %, session 4).
+# One locomotion and one MetaWorld task. button-press, because at the quick preset's 2000 IQL updates
+# drawer-open stayed at 0 % success for every column (CPU, 2026-12-12), which tells a reader nothing;
+# button-press spreads the columns (0 to 100 %, 2923b1d).
 QUICK_TASKS = ("hopper-medium-replay", "button-press")
 
 
