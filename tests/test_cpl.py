@@ -112,3 +112,18 @@ def test_pair_dataset_rejects_bad_batches():
         cpl.pair_dataset({k: v for k, v in batch.items() if k != "labels"})
     with pytest.raises(PrefMMTInputError, match="actions_2"):
         cpl.pair_dataset(dict(batch, actions_2=batch["actions_2"][:, :3]))
+
+
+def test_defaults_follow_cpl_code_deterministic_actor_and_96_comparisons():
+    cfg = cpl.CPLConfig()
+    assert cfg.deterministic_policy is True and cfg.batch_size == 96
+    # the deterministic score is -||mu(s) - a||^2 at unit scale; the Gaussian option differs
+    actor = cpl.actor_def(cfg, 2)
+    params = actor.init_params(jax.random.PRNGKey(0), 3)
+    obs = jnp.ones((4, 3))
+    act = jnp.full((4, 2), 0.5)
+    mean, _ = actor.dist_params(params, obs, None)
+    det = cpl._log_probs(cfg, actor, params, obs, act, None)
+    np.testing.assert_allclose(det, -jnp.sum((mean - act) ** 2, -1), rtol=1e-6)
+    gauss = cpl._log_probs(cpl.CPLConfig(deterministic_policy=False), actor, params, obs, act, None)
+    assert not np.allclose(det, gauss)

@@ -312,6 +312,14 @@ def test_the_paper_protocol_settles_the_choices_that_change_numbers():
     for knob, other in (("seq_len", 25), ("pt_weighted_sum", False), ("cpl_deterministic", False),
                         ("cpl_batch_size", 48)):
         assert full.replace(**{knob: other}).fingerprint("hopper-medium-replay") != fp, knob
+    # each of the other choices is one flag away
+    from prefmmt_jax.table1 import cli
+    other = cli.config_from_args(cli.build_parser().parse_args(
+        ["--seq_len", "25", "--pt_weighted_sum", "false", "--cpl_gaussian", "--cpl_batch_size", "48"]))
+    assert (other.seq_len, other.pt_weighted_sum, other.cpl_deterministic, other.cpl_batch_size) == (25, False, False, 48)
+    from prefmmt_jax.table1.stages import reward_model_config
+    assert reward_model_config(full, "PT").use_weighted_sum is True
+    assert reward_model_config(other, "PT").use_weighted_sum is False
 
 
 def test_cli_arguments_select_a_sub_table(monkeypatch, tmp_path):

@@ -10,11 +10,12 @@ pre-training after which the optimiser and the lr schedule restart (CPL's `bc_st
 paper removed that pre-training, hence `bc_steps=0` by default.
 
 Defaults follow CPL's MetaWorld config: alpha 0.1, lambda 0.5, Adam lr 1e-4 with a 10k-step linear
-warmup, actor MLP [512, 512] with dropout 0.25, tanh mean, orthogonal init. Our choices where CPL's
-code and PT's data differ: the actor is IQL's `NormalTanhPolicy` (state-independent std, which is
-what CPL's `DiagonalGaussianMLPActor` with `state_dependent_log_std=False` amounts to), so the
-same evaluation (`deterministic(params, obs)`) serves IQL and CPL; a batch is 48 pairs = 96
-segments (CPL's "batch 96" read as segments); segments are PT query segments (no padding).
+warmup, actor MLP [512, 512] with dropout 0.25, tanh mean, orthogonal init, a deterministic actor
+scored by -||mu(s) - a||^2 at unit scale, 96 comparisons a batch. The options: `deterministic_policy
+=False` scores with the Gaussian log-density of IQL's `NormalTanhPolicy` (state-independent std,
+what CPL's `DiagonalGaussianMLPActor` with `state_dependent_log_std=False` amounts to); `batch_size
+=48` reads CPL's "batch 96" as segments. Either way the actor is a `NormalTanhPolicy`, so the same
+evaluation (`deterministic(params, obs)`) serves IQL and CPL; segments are PT query segments.
 
 Pure functions over `CPLState`; `update_chunk` is one jitted `lax.scan` that samples pairs on the
 device, `update_runs` vmaps it over seeds / hparams.
@@ -44,11 +45,11 @@ class CPLConfig:
 
     hidden_dims: tuple[int, ...] = (512, 512)
     dropout: float = 0.25
-    batch_size: int = 48               # pairs per update (96 segments)
+    batch_size: int = 96               # comparisons (pairs) per update, as CPL's MetaWorld config
     max_steps: int = 500_000
     warmup_steps: int = 10_000         # linear lr warmup (CPL's MetaWorld schedule); 0 = none
     bc_steps: int = 0                  # BC pre-training steps before CPL (PrefMMT: none)
-    deterministic_policy: bool = False  # log pi ~ -||mu(s) - a||^2 instead of the Gaussian log-density
+    deterministic_policy: bool = True  # CPL's actor: log pi ~ -||mu(s) - a||^2 (False: Gaussian log-density)
     scan_unroll: int = 1
     compute_dtype: str = "float32"     # "bfloat16": dense layers in bf16, params/losses float32
 

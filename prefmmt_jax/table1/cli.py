@@ -27,14 +27,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", help=f"comma-separated methods (known: {', '.join(tcfg.METHODS)})")
     p.add_argument("--results_dir", default=None, help="where table1.jsonl and the tables go (default results)")
     p.add_argument("--data_source", choices=tcfg.SOURCES, default=None)
-    p.add_argument("--data_preset", default=None, help="preset of the generated datasets (tiny | full)")
+    p.add_argument("--data_preset", default=None,
+                   help="preset of the generated datasets (tiny | full | paper; default: quick tiny, else paper)")
     p.add_argument("--d4rl_dir", default=None, help="folder of D4RL HDF5 files (default $D4RL_DATASET_DIR)")
     p.add_argument("--labels_dir", default=None, help="folder of PT's human labels")
     p.add_argument("--trust_pickle", action="store_true", help="allow reading PT's pickled label files")
     p.add_argument("--cache_dir", default=None, help="cache of generated data (default $PREFMMT_DATA)")
     p.add_argument("--iql_updates", type=int, default=None)
     p.add_argument("--reward_epochs", type=int, default=None)
-    p.add_argument("--seq_len", type=int, default=None, help="relabel window length (PT default 25)")
+    p.add_argument("--seq_len", type=int, default=None,
+                   help="relabel window length (default: the paper's 100; PT's code default is 25)")
+    p.add_argument("--pt_weighted_sum", choices=("true", "false"), default=None,
+                   help="PT column with the preference-attention layer (default true; PT's README: false)")
+    p.add_argument("--cpl_gaussian", action="store_true",
+                   help="CPL scores segments with the Gaussian log-density (default: CPL's deterministic actor)")
+    p.add_argument("--cpl_batch_size", type=int, default=None, help="CPL pairs per update (default 96, CPL's)")
     p.add_argument("--iql_compute_dtype", choices=tcfg.IQL_DTYPES, default=None,
                    help="IQL's dense layers (bfloat16: faster on a GPU, other numbers)")
     p.add_argument("--iql_adam_moments", choices=tcfg.IQL_DTYPES, default=None,
@@ -55,9 +62,14 @@ def config_from_args(args) -> tcfg.Table1Config:
                 value = tuple(tcfg.task_spec(t).name for t in value)
             overrides[name] = value
     for name in ("results_dir", "data_source", "data_preset", "labels_dir", "cache_dir",
-                 "iql_updates", "reward_epochs", "seq_len", "iql_compute_dtype", "iql_adam_moments"):
+                 "iql_updates", "reward_epochs", "seq_len", "iql_compute_dtype", "iql_adam_moments",
+                 "cpl_batch_size"):
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)
+    if args.pt_weighted_sum is not None:
+        overrides["pt_weighted_sum"] = args.pt_weighted_sum == "true"
+    if args.cpl_gaussian:
+        overrides["cpl_deterministic"] = False
     d4rl_dir = args.d4rl_dir or os.environ.get("D4RL_DATASET_DIR")
     if d4rl_dir:
         overrides["d4rl_dir"] = d4rl_dir

@@ -246,5 +246,12 @@ def write_outputs_for(cfg: Table1Config, records, log=print) -> dict:
     pngs = plots.plot_all(records, cfg.tasks, out_dir)
     rows = render.build_rows(records, cfg.tasks, cfg.methods)
     log(render.render_summary(rows, cfg.methods))
+    out = {"tables": paths, "plots": pngs}
+    if cfg.preset == "full":     # the paper protocol: every task's measured cells, beside the paper
+        from prefmmt_jax.table1 import measured
+        current = [r for r in ResultStore(results_path(cfg)).read()
+                   if r.preset == cfg.preset and r.fingerprint == json.loads(json.dumps(cfg.fingerprint(r.task)))]
+        out["measured"] = measured.write_measured(current, out_dir)
+        paths = {**paths, **{f"measured_{k}": v for k, v in out["measured"].items()}}
     log("wrote " + ", ".join(str(p) for p in list(paths.values()) + pngs))
-    return {"tables": paths, "plots": pngs}
+    return out
