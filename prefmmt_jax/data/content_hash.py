@@ -31,3 +31,11 @@ def labels_digest(labels) -> str:
     return array_digest({"indices_1": np.asarray(labels.indices_1), "indices_2": np.asarray(labels.indices_2),
                          "labels": np.asarray(labels.labels),
                          "query_len": np.asarray([int(labels.query_len)])})
+
+
+def task_data_digest(raw: Mapping[str, object], labels_by_teacher: Mapping[str, object]) -> str:
+    """The content hash of one task's data: the D4RL arrays as read and every teacher's labels.
+    The Table 1 records and the dataset CLI both report this one number."""
+    return array_digest({"dataset": {k: v for k, v in raw.items() if isinstance(v, np.ndarray)},
+                         "labels": {t: {"digest": np.frombuffer(labels_digest(lab).encode(), np.uint8)}
+                                    for t, lab in labels_by_teacher.items()}})

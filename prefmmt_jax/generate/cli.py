@@ -33,6 +33,15 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+def _data_hash(entry) -> str:
+    """The content hash a Table 1 record of this task will carry (dataset arrays + both teachers)."""
+    from prefmmt_jax.data.content_hash import task_data_digest
+    from prefmmt_jax.data.d4rl import load_d4rl_hdf5
+    from prefmmt_jax.data.labels import load_labels
+    teachers = {t: load_labels(v["npz"]) for t, v in sorted(entry["labels"].items()) if isinstance(v, dict)}
+    return task_data_digest(load_d4rl_hdf5(entry["hdf5"]), teachers)
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     from prefmmt_jax.generate.api import build
@@ -49,7 +58,8 @@ def main(argv=None) -> int:
     summary = {"preset": args.preset, "out": os.path.join(out, args.preset), "seconds": round(time.time() - start, 1),
                "tasks": {k: {"hdf5": v.get("hdf5"), "labels": {t: v["labels"][t]["pt_dir"]
                                                               for t in ("synthetic", "scripted")}
-                             if "labels" in v else None} for k, v in results.items()}}
+                             if "labels" in v else None,
+                             "data_hash": _data_hash(v) if "labels" in v else None} for k, v in results.items()}}
     print(json.dumps(summary, indent=1))
     return 0
 

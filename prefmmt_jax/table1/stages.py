@@ -76,10 +76,7 @@ def load_task(cfg: Table1Config, spec: TaskSpec) -> TaskData:
         info["teacher_labels"] = {t: labels_mod.load_labels(v["npz"]) for t, v in sorted(teachers.items())}
         info.update(hdf5=str(paths["hdf5"]), reference_path=paths.get("references"),
                     reference_source="ours" if paths.get("references") else "d4rl")
-    info["data_hash"] = content_hash.array_digest(
-        {"dataset": {k: v for k, v in raw.items() if isinstance(v, np.ndarray)},
-         "labels": {t: {"digest": np.frombuffer(content_hash.labels_digest(lab).encode(), np.uint8)}
-                    for t, lab in info.get("teacher_labels", {source: labels}).items()}})
+    info["data_hash"] = content_hash.task_data_digest(raw, info.get("teacher_labels", {source: labels}))
     qdata = d4rl.qlearning_dataset(raw, max_episode_steps=spec.horizon)
     qdata = {k: v for k, v in qdata.items() if isinstance(v, np.ndarray)}
     qdata["dones_float"] = d4rl.dones_float(qdata)
