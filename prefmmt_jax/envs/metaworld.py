@@ -12,6 +12,11 @@ Settings (fixed, shared by data generation and evaluation):
   * 500-step episodes (``max_path_length``); MetaWorld never terminates on success;
   * episode success = max over the episode of ``info["success"]``.
 
+``render_state`` / ``apply_render_state``: what a frame of an episode needs to be drawn again
+later (``prefmmt_jax.labeling``): ``qpos``, ``qvel``, the mocap pose, and the model positions of
+the task's placed body and site (``RENDER_BODY``, ``RENDER_SITE``: reset moves them in the model,
+not in ``qpos``).
+
 ``MetaWorldBatch`` runs ``n_envs`` episodes side by side (``SyncVectorEnv`` by default; measured
 on 2 cores: see ``experiments/bench_mjx_envs.py --metaworld``). Sub-env ``i`` is seeded from
 (seed, i), so a batch is deterministic per seed.
@@ -31,6 +36,14 @@ EPISODE_LENGTH = 500
 OBS_DIM = 39
 ACT_DIM = 4
 GOAL_SLICE = slice(36, 39)
+# The body and site each task's reset places by editing the model. Where reset leaves one alone
+# (sweep-into's object moves through its free joint; button-press has no goal site) a constant
+# one is named, so every task stores the same fields.
+RENDER_BODY = {"sweep-into": "obj", "drawer-open": "drawer", "button-press": "box",
+               "window-close": "window"}
+RENDER_SITE = {"sweep-into": "goal", "drawer-open": "goal", "button-press": "hole",
+               "window-close": "goal"}
+RENDER_STATE_FIELDS = ("qpos", "qvel", "mocap_pos", "mocap_quat", "body_pos", "site_pos")
 
 
 def canonical_metaworld_task(name: str) -> str:
@@ -75,7 +88,7 @@ def make_metaworld_env(task: str, seed: int = 0, index: int = 0):
         raw.__dict__.pop("sawyer_observation_space", None)
         raw.observation_space = raw.sawyer_observation_space
     raw.max_path_length = EPISODE_LENGTH
-    env = _Reseedable(gym.wrappers.TimeLimit(raw, EPISODE_LENGTH), index=index)
+    env = _Reseedable(gym.wrappers.TimeLimit(raw, EPISODE_LENGTH), index=index, task=task)
     env.reseed(seed)
     return env
 
@@ -83,14 +96,52 @@ def make_metaworld_env(task: str, seed: int = 0, index: int = 0):
 class _Reseedable(_gym().Wrapper):
     """Lets a vector env reseed every sub-env from one batch seed (``call("reseed", seed)``)."""
 
-    def __init__(self, env, index: int):
+    def __init__(self, env, index: int, task: str):
         super().__init__(env)
         self.index = int(index)
+        self.task = task
 
     def reseed(self, seed: int) -> int:
         s = sub_env_seed(seed, self.index)
         self.env.unwrapped.seed(s)
         return s
+
+    def render_state(self) -> dict:
+        return render_state(self.env.unwrapped, self.task)
+
+
+def render_state(raw_env, task: str) -> dict:
+    """The simulator state a frame needs (see ``RENDER_STATE_FIELDS``), copied, flat float64."""
+    model, data = raw_env.model, raw_env.data
+    task = canonical_metaworld_task(task)
+    return {"qpos": np.array(data.qpos, np.float64), "qvel": np.array(data.qvel, np.float64),
+            "mocap_pos": np.array(data.mocap_pos, np.float64).reshape(-1),
+            "mocap_quat": np.array(data.mocap_quat, np.float64).reshape(-1),
+            "body_pos": np.array(model.body(RENDER_BODY[task]).pos, np.float64),
+            "site_pos": np.array(model.site(RENDER_SITE[task]).pos, np.float64)}
+
+
+def apply_render_state(model, data, task: str, state) -> None:
+    """Put a stored ``render_state`` into ``model`` / ``data`` and recompute positions (``mj_forward``)."""
+    import mujoco
+
+    task = canonical_metaworld_task(task)
+    model.body(RENDER_BODY[task]).pos = state["body_pos"]
+    model.site(RENDER_SITE[task]).pos = state["site_pos"]
+    data.qpos[:] = state["qpos"]
+    data.qvel[:] = state["qvel"]
+    data.mocap_pos[:] = np.reshape(state["mocap_pos"], data.mocap_pos.shape)
+    data.mocap_quat[:] = np.reshape(state["mocap_quat"], data.mocap_quat.shape)
+    mujoco.mj_forward(model, data)
+
+
+def model_xml_path(task: str) -> str:
+    """The MJCF file of ``task``'s env (what ``apply_render_state`` expects a model of)."""
+    env = make_metaworld_env(task)
+    try:
+        return str(env.unwrapped.model_name)
+    finally:
+        env.close()
 
 
 @dataclasses.dataclass
@@ -104,6 +155,7 @@ class BatchRollout:
     actions: Optional[np.ndarray] = None        # [n, T, 4]
     rewards: Optional[np.ndarray] = None        # [n, T]
     successes: Optional[np.ndarray] = None      # [n, T] per-step info["success"]
+    render_states: Optional[dict] = None        # {field: [n, T+1, k]} (``render_state`` per step)
 
 
 class MetaWorldBatch:
@@ -165,7 +217,8 @@ class MetaWorldBatch:
         success = np.zeros(n)
         lengths = np.zeros(n, dtype=np.int64)
         alive = np.ones(n, dtype=bool)
-        rec = {"obs": [obs], "act": [], "rew": [], "suc": []} if record else None
+        rec = {"obs": [obs], "act": [], "rew": [], "suc": [], "state": [self.vec.call("render_state")]} \
+            if record else None
         steps = range(T)
         if progress:
             from tqdm import tqdm
@@ -179,6 +232,7 @@ class MetaWorldBatch:
             if rec is not None:
                 rec["obs"].append(obs); rec["act"].append(actions)
                 rec["rew"].append(reward); rec["suc"].append(step_success)
+                rec["state"].append(self.vec.call("render_state"))
             alive &= ~(terminated | truncated)
             if not alive.any():
                 break
@@ -188,6 +242,8 @@ class MetaWorldBatch:
             out.actions = np.stack(rec["act"], axis=1)
             out.rewards = np.stack(rec["rew"], axis=1)
             out.successes = np.stack(rec["suc"], axis=1)
+            out.render_states = {f: np.stack([np.stack([lane[f] for lane in step]) for step in rec["state"]],
+                                             axis=1) for f in RENDER_STATE_FIELDS}
         return out
 
     def close(self) -> None:

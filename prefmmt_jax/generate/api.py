@@ -132,7 +132,7 @@ def build(preset: str, tasks: Iterable[str], cache_dir=None, progress: bool = Tr
         else:
             path = metaworld.dataset_path(root, base)
             ref_path = os.path.join(root, "references", f"{base}.json")
-            h = recipe_hash("metaworld", base, preset, mw_preset, spec.seed)
+            h = recipe_hash("metaworld", base, preset, mw_preset, spec.seed, {"layout": metaworld.DATA_LAYOUT})
 
             def build_mw(b=base):
                 stats = metaworld.build_task(b, mw_preset, preset, root, spec.seed, progress)

@@ -9,7 +9,10 @@ actions clipped to [-1, 1] and stored as executed. The env is
 ``prefmmt_jax.envs.metaworld`` (v3, goal visible, random object/goal per reset, 500 steps), the
 same one evaluation uses. Episodes never terminate (``terminals`` all False); the 500th step is a
 ``timeout``. Kept per step: ``infos/success`` (0/1), ``infos/noise`` (sigma; -1 = random policy,
--2 = cross-task), ``infos/episode`` (episode id). Attrs record the per-level success rates (and,
+-2 = cross-task), ``infos/episode`` (episode id), and the simulator state a frame needs to be drawn
+again (``prefmmt_jax.labeling``): ``infos/qpos``, ``infos/qvel``, ``infos/mocap_pos``,
+``infos/mocap_quat``, ``infos/body_pos``, ``infos/site_pos`` (``envs.metaworld.render_state``,
+the state BEFORE the row's action, like ``observations``). ``DATA_LAYOUT`` enters the recipe hash. Attrs record the per-level success rates (and,
 for cross-task, which task's policy ran how many episodes).
 """
 from __future__ import annotations
@@ -27,6 +30,9 @@ from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.generate.presets import MetaWorldPreset
 
 TASKS = ("sweep-into", "drawer-open", "button-press", "window-close")
+# 2: rows carry the render state (infos/qpos, ...). Part of the dataset's recipe hash, so files
+# written before it are rebuilt.
+DATA_LAYOUT = 2
 RANDOM_LEVEL = -1.0
 CROSS_TASK_LEVEL = -2.0
 
@@ -51,7 +57,10 @@ def _episodes_to_rows(rollout, level: float, first_episode: int) -> Dict[str, np
     obs = rollout.observations                                   # [n, T+1, 39]
     timeouts = np.zeros((n, t), bool)
     timeouts[:, -1] = True
-    return {"observations": obs[:, :-1].reshape(n * t, -1), "next_observations": obs[:, 1:].reshape(n * t, -1),
+    states = {f"infos/{name}": value[:, :-1].reshape(n * t, -1).astype(np.float32)
+              for name, value in (rollout.render_states or {}).items()}
+    return {**states, "observations": obs[:, :-1].reshape(n * t, -1),
+            "next_observations": obs[:, 1:].reshape(n * t, -1),
             "actions": np.clip(rollout.actions, -1.0, 1.0).reshape(n * t, -1),
             "rewards": rollout.rewards.reshape(-1), "terminals": np.zeros(n * t, bool),
             "timeouts": timeouts.reshape(-1), "infos/success": rollout.successes.reshape(-1).astype(np.float32),
@@ -98,6 +107,7 @@ def collect_task(task: str, preset: MetaWorldPreset, seed: int, progress: bool =
                     sources[source] = sources.get(source, 0) + keep
                 for name in ("observations", "actions", "rewards", "successes"):
                     setattr(roll, name, getattr(roll, name)[:keep])
+                roll.render_states = {k: v[:keep] for k, v in roll.render_states.items()}
                 parts.append(_episodes_to_rows(roll, level, episode))
                 episode += keep
                 succ += roll.success[:keep].tolist()
