@@ -208,6 +208,14 @@ def test_metaworld_tiny_task_has_successes_and_failures(tmp_path, capsys):
     assert np.abs(data["observations"][:, 36:39]).sum() > 0    # goal visible
     report = validate_episodes(data, max_episode_steps=500, strict=True)
     assert report["n_episodes"] == n_eps
+    # the render state (prefmmt-label) is the state BEFORE the row's action, like observations: the
+    # hand's mocap target moves by action / 100 from a row to the next (unless clipped at the edge)
+    assert data["infos/qpos"].shape == (n_eps * 500, 10) and data["infos/qvel"].shape == (n_eps * 500, 10)
+    assert data["infos/mocap_pos"].shape == (n_eps * 500, 3) and data["infos/body_pos"].shape == (n_eps * 500, 3)
+    inside = ~data["timeouts"][:-1]
+    moved = np.diff(data["infos/mocap_pos"], axis=0)[inside]
+    match = lambda actions: np.mean(np.all(np.abs(moved - actions[inside] / 100) < 2e-5, axis=1))
+    assert match(data["actions"][:-1, :3]) > 0.5 > 0.1 > match(data["actions"][1:, :3])   # not a row late
     labels = load_labels(res["labels"]["synthetic"]["npz"])
     assert labels.query_len == 50 and len(labels) == PRESET.labels.n_pairs
     raw = labels.raw
