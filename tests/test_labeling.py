@@ -293,6 +293,19 @@ def test_browser_labels_by_clicks_and_keys_across_a_restart(prepared, tmp_path):
         assert "Which hopper" in driver.find_element(By.ID, "instruction").text
         frame = driver.execute_script("return window.labelState.frame;")
         _wait(driver, f"window.labelState.frame !== {frame}")                 # the shared clock runs
+        # the canvases show frame t of segment 1 (left) and segment 2 (right), as tiled in the strips
+        driver.execute_script("window.labelState.playing = false; window.labelState.clock = 4;")
+        _wait(driver, "window.labelState.frame === 4")
+        manifest = read_manifest(folder)
+        for side, start in (("left", manifest["indices_1"][0]), ("right", manifest["indices_2"][0])):
+            shown = np.asarray(driver.execute_script(
+                f"const c = document.getElementById('{side}');"
+                "return Array.from(c.getContext('2d').getImageData(0, 0, c.width, c.height).data);"),
+                dtype=int).reshape(SIZE, SIZE, 4)[..., :3]
+            frames = untile_frames(decode_image(clip_path(folder, start)), QUERY_LEN, SIZE, COLUMNS).astype(int)
+            assert int(np.argmin(np.abs(frames - shown).mean(axis=(1, 2, 3)))) == 4
+            assert np.abs(frames[4] - shown).mean() < 3.0
+        driver.execute_script("window.labelState.playing = true;")
         driver.find_element(By.ID, "btn-left").click()                          # pair 0: click
         _wait(driver, "window.labelState.ready && window.labelState.pos === 1")
         body = driver.find_element(By.TAG_NAME, "body")

@@ -21,12 +21,21 @@ from prefmmt_jax.errors import PrefMMTInputError
 PROG = "prefmmt-label"
 
 
+class _DefaultsHelp(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows a flag's default unless it is None / False (those helps say what happens instead)."""
+
+    def _get_help_string(self, action):
+        if action.default in (None, False):
+            return action.help
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from prefmmt_jax.labeling import export as export_mod
     from prefmmt_jax.labeling import prepare as prep
     from prefmmt_jax.labeling import server
 
-    fmt = argparse.ArgumentDefaultsHelpFormatter
+    fmt = _DefaultsHelp
     parser = argparse.ArgumentParser(prog=PROG, description="Label preferences between clip pairs in a browser.",
                                      formatter_class=fmt)
     sub = parser.add_subparsers(dest="command", required=True)

@@ -185,7 +185,11 @@ def teacher_raw_labels(dataset, domain: str, idx1, idx2, query_len: int, seed: i
     from prefmmt_jax.generate.teachers import TEACHERS, label_pairs
     from prefmmt_jax.data.labels import PreferenceLabels
 
-    arrays = teacher_arrays(dataset, domain)
+    try:
+        arrays = teacher_arrays(dataset, domain)
+    except KeyError as exc:   # a file made elsewhere may lack what a teacher reads (infos/success)
+        warnings.warn(f"no teacher labels: the dataset lacks {exc}", stacklevel=2)
+        return {}
     out = {}
     for i, name in enumerate(TEACHERS):
         targets = label_pairs(name, domain, arrays, idx1, idx2, query_len, seed=seed + TEACHER_SEED_OFFSET + i)
@@ -195,8 +199,11 @@ def teacher_raw_labels(dataset, domain: str, idx1, idx2, query_len: int, seed: i
 
 def _identity(manifest: Mapping) -> dict:
     """What an existing folder must share with a rerun (its answers belong to these)."""
-    keys = ("task", "env_id", "dataset_sha256", "query_len", "indices_1", "indices_2", "render", "fps")
-    return {k: manifest.get(k) for k in keys}
+    keys = ("task", "env_id", "dataset_sha256", "query_len", "indices_1", "indices_2", "fps")
+    out = {k: manifest.get(k) for k in keys}
+    # where the installed model file lives may change; how clips are drawn may not
+    out["render"] = {k: v for k, v in (manifest.get("render") or {}).items() if k != "xml_path"}
+    return out
 
 
 def prepare(cfg: PrepareConfig) -> dict:
@@ -243,7 +250,7 @@ def prepare(cfg: PrepareConfig) -> dict:
                                     expected=f"start + query_len <= {size} (indices into qlearning_dataset)")
     teachers = teacher_raw_labels(dataset, domain, idx1, idx2, query_len, cfg.seed)
     idx1, idx2 = idx1[positions], idx2[positions]
-    teachers = {name: [raw[p] for p in positions] for name, raw in teachers.items()}
+    teachers = {name: [raw[p] for p in positions] for name, raw in teachers.items()}   # may be {}
     crossing = crossing_report(dones_float(qdata), idx1, idx2, query_len)
     if crossing["n_pairs_crossing"]:
         warnings.warn(f"{crossing['n_pairs_crossing']} of {len(idx1)} pairs have a segment that crosses an "
@@ -265,8 +272,9 @@ def prepare(cfg: PrepareConfig) -> dict:
     manifest_path = os.path.join(cfg.out, MANIFEST_NAME)
     if os.path.exists(manifest_path):
         old = read_manifest(cfg.out)
+        previous = _identity(old)
         for key, value in _identity(manifest).items():
-            if old.get(key) != value:
+            if previous[key] != value:
                 raise PrefMMTInputError(
                     f"was prepared with another {key} than this run's; its answers belong to those pairs",
                     file=manifest_path, field=key, expected="the same arguments, or a new --out folder")
