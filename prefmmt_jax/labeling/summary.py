@@ -7,7 +7,7 @@ unanswered pairs take no part in any agreement figure.
 from __future__ import annotations
 
 import itertools
-from typing import Dict, Mapping, Optional, Sequence
+from typing import Mapping, Optional, Sequence
 
 import numpy as np
 
