@@ -390,3 +390,14 @@ def test_metaworld_render_state_restores_the_scene():
         apply_render_state(model, data, task, {**state, "body_pos": state["body_pos"] + 0.05})
         assert not np.allclose(data.geom_xpos, live.geom_xpos, atol=1e-3)
         env.close()
+
+
+def test_serve_and_export_refuse_unfinished_folders(prepared, tmp_path, capsys):
+    folder = str(_copy_folder(prepared, tmp_path))
+    assert cli.main(["export", folder, "--out", str(tmp_path / "out")]) == 2
+    assert "no answers to export" in capsys.readouterr().err
+    os.remove(clip_path(folder, read_manifest(folder)["indices_2"][0]))
+    with pytest.raises(PrefMMTInputError, match="clips are not rendered yet"):
+        LabelServer(folder, "127.0.0.1", 0)
+    assert cli.main(["serve", str(tmp_path)]) == 2
+    assert "not a labelling folder" in capsys.readouterr().err
