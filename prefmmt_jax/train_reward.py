@@ -1,26 +1,33 @@
-"""Train a preference reward model: `python -m prefmmt_jax.train_reward` (`prefmmt-train-reward`).
+"""Train a preference reward model: `prefmmt-train-reward` (`python -m prefmmt_jax.train_reward`).
 
-PT-like flags (`JaxPref/new_preference_reward_main.py`):
+PT's flags (`JaxPref/new_preference_reward_main.py`) are accepted, so PT's README command runs
+as it is (`--comment`, `--use_human_label`, `--skip_flag 0`, `--logging.output_dir`,
+`--transformer.{embd_dim,n_layer,n_head,use_weighted_sum,pref_attn_embd_dim,train_type}`):
 
-    python -m prefmmt_jax.train_reward --env hopper-medium-replay-v2 --dataset hopper-mr.hdf5 \\
-        --data_dir human_labels --model_type PrefMMT --num_query 100 --n_epochs 10000 --seed 0
+    prefmmt-train-reward --use_human_label True --comment exp1 --transformer.embd_dim 256 \\
+        --transformer.n_layer 1 --transformer.n_head 4 --env hopper-medium-replay-v2 \\
+        --logging.output_dir './logs/pref_reward' --batch_size 256 --num_query 100 --query_len 100 \\
+        --n_epochs 10000 --skip_flag 0 --seed 0 --model_type PrefTransformer
 
 Inputs
-- `--dataset`: a D4RL-format HDF5 file (default `{data_dir}/{env}.hdf5`). Indices of the labels point
-  into `qlearning_dataset` of it, as in PT.
+- `--dataset`: a D4RL-format HDF5 file or a Minari dataset (its folder or its id under
+  $MINARI_DATASETS_PATH). Default: `{data_dir}/{env}.hdf5`, else the D4RL file of `--env` in
+  $D4RL_DATASET_DIR, else the Minari dataset `--env`. Label indices point into
+  `qlearning_dataset` of it, as in PT.
 - labels: `--labels FILE_OR_FOLDER`, or found under `--data_dir`: `{env}.npz`, `{env}.json`,
-  `{env}/labels.npz|json` (our formats, no pickle) or PT's `{env}/` folder of three pickles, which is
-  read only with `--trust_pickle`.
-- `--selection split` (default, disjoint train / held-out) or `last_k` (PT: held-out ⊂ train).
+  `{env}/labels.npz|json` (our formats, no pickle), PT's `{env}/` folder of three pickles or
+  Uni-RLHF's `{env}_human_labels/` folder (pickles are read only with `--trust_pickle`).
+- `--selection split` (default, disjoint train / held-out) or `last_k` (PT: held-out subset of train).
 
-Outputs in the run dir `{output_dir}/{env}/{model_type}/s{seed}` (PT's layout without `comment`):
-`metrics.csv`, `metrics.json`, `learning_curves.png`, `best_reward_model/` and
-`final_reward_model/` (orbax + JSON; `load_reward_model(run_dir)`), `checkpoints/` (resume: rerun
-the same command), and with `--export_pt` PT's `best_model.pkl` / `model.pkl`.
+Outputs in the run dir `{output_dir}/{env}/{model_type}[/{comment}]/s{seed}` (PT's layout):
+`config.json` (at the start: argv, configs, provenance), `metrics.csv` (a row per evaluation,
+written as training goes), `metrics.json` (with provenance), `learning_curves.png`,
+`best_reward_model/` and `final_reward_model/` (orbax + JSON; `load_reward_model(run_dir)`),
+`checkpoints/` (resume: rerun the same command), with `--export_pt` PT's `best_model.pkl` /
+`model.pkl`, and with `--logger tensorboard` TensorBoard scalars under `tensorboard/`.
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import io
 import json
@@ -30,67 +37,99 @@ import time
 from typing import Sequence
 
 
+from prefmmt_jax import cli_common as cli
 from prefmmt_jax.errors import PrefMMTInputError
 
 METRIC_COLUMNS = ("epoch", "step", "lr", "train_loss", "train_acc", "eval_loss", "eval_acc", "eval_ties")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="prefmmt-train-reward", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> cli.Parser:
+    p = cli.Parser("prefmmt-train-reward", description=__doc__)
     p.add_argument("--env", required=True, help="task id, e.g. hopper-medium-replay-v2 (names the label folder)")
     p.add_argument("--model_type", default="PrefMMT",
-                   help="MR, PrefLSTM, PT, PrefMMT, PrefIntra, PrefInter (PT names PrefTransformer, NMR accepted)")
-    p.add_argument("--dataset", default=None, help="D4RL-format HDF5 file (default {data_dir}/{env}.hdf5)")
+                   help="MR, PrefLSTM, PT, PrefMMT, PrefIntra, PrefInter (PT's PrefTransformer and NMR accepted)")
+    p.add_argument("--dataset", default=None, help="D4RL HDF5 file or Minari dataset (folder or id); "
+                                                   "None: {data_dir}/{env}.hdf5, $D4RL_DATASET_DIR, Minari id {env}")
     p.add_argument("--data_dir", default="./human_label", help="label folder root (PT: ./human_label)")
-    p.add_argument("--labels", default=None, help="a label file (.npz/.json) or a PT label folder")
-    p.add_argument("--trust_pickle", action="store_true", help="allow reading PT's pickled label files")
+    p.add_argument("--labels", default=None, help="a label file (.npz/.json) or a PT / Uni-RLHF label folder")
+    p.add_argument("--trust_pickle", action="store_true", help="allow reading PT's / Uni-RLHF's pickled label files")
+    p.add_argument("--use_human_label", **cli.bool_arg(), default=True,
+                   help="PT: True trains on the file's labels; False on PT's scripted teacher for the same pairs")
     p.add_argument("--num_query", type=int, default=100, help="use the last K labels (PT's pool)")
-    p.add_argument("--query_len", type=int, default=None, help="segment length (default: the labels')")
-    p.add_argument("--batch_size", type=int, default=256)
-    p.add_argument("--n_epochs", type=int, default=10000)
-    p.add_argument("--eval_every", type=int, default=5, help="epochs between held-out evaluations (PT eval_period)")
+    p.add_argument("--query_len", type=int, default=None, help="segment length (None: the labels')")
+    p.add_argument("--batch_size", type=int, default=256, help="pairs per minibatch")
+    p.add_argument("--n_epochs", type=int, default=10000, help="epochs over the training pairs")
+    p.add_argument("--eval_every", "--eval_period", type=int, default=5,
+                   help="epochs between held-out evaluations (PT: eval_period)")
     p.add_argument("--ckpt_every", type=int, default=0, help="epochs between resume checkpoints (0: at each eval)")
-    p.add_argument("--seed", type=int, default=42)
+    p.add_argument("--seed", type=int, default=42, help="training seed (PT's default 42)")
     p.add_argument("--data_seed", type=int, default=42, help="seed of the train / held-out split")
-    p.add_argument("--preset", default="paper", choices=("paper", "tiny"))
-    p.add_argument("--selection", default="split", choices=("split", "last_k"))
-    p.add_argument("--heldout_fraction", type=float, default=0.1)
-    p.add_argument("--lr", type=float, default=None, help="base learning rate (default: per model)")
-    p.add_argument("--weight_decay", type=float, default=None)
+    p.add_argument("--preset", default="paper", choices=("paper", "tiny"), help="model size preset")
+    p.add_argument("--selection", default="split", choices=("split", "last_k"), help="train / held-out rule")
+    p.add_argument("--heldout_fraction", type=float, default=0.1, help="share of the pool held out")
+    p.add_argument("--lr", type=float, default=None, help="base learning rate (None: per model)")
+    p.add_argument("--weight_decay", type=float, default=None, help="None: per model")
     p.add_argument("--max_episode_steps", type=int, default=None,
-                   help="for files without timeouts (default: the file's attribute, else 1000)")
-    p.add_argument("--output_dir", default="./logs/pref_reward")
+                   help="for files without timeouts (None: the file's attribute, else 1000)")
+    p.add_argument("--output_dir", "--logging.output_dir", default="./logs/pref_reward",
+                   help="root of the run folders (PT: --logging.output_dir)")
+    p.add_argument("--comment", default=None, help="PT's experiment name, a level of the run folder")
     p.add_argument("--export_pt", action="store_true", help="also write PT's best_model.pkl / model.pkl")
-    p.add_argument("--early_stop", action="store_true")
+    p.add_argument("--early_stop", **cli.bool_arg(), default=False, help="PT's early stopping")
+    p.add_argument("--skip_flag", type=int, default=0,
+                   help="PT's filter of newly sampled queries; only 0 here (the queries come from the label files)")
     p.add_argument("--dropout_prng", default="threefry", choices=("threefry", "rbg"),
-                   help="generator of the dropout masks (rbg: XLA's RngBitGenerator, faster on GPU)")
+                   help="generator of the dropout masks (rbg: XLA's RngBitGenerator)")
+    for field, kind, text in PT_TRANSFORMER_FLAGS:
+        p.add_argument(f"--transformer.{field}", dest=f"transformer_{field}", default=None,
+                       **(cli.bool_arg() if kind is bool else {"type": kind}), help=text)
+    cli.add_logger(p)
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
     return p
 
 
-def _find_labels(args) -> str:
-    if args.labels:
-        return args.labels
-    root, env = args.data_dir, args.env
-    for candidate in (os.path.join(root, f"{env}.npz"), os.path.join(root, f"{env}.json"),
-                      os.path.join(root, env, "labels.npz"), os.path.join(root, env, "labels.json"),
-                      os.path.join(root, env)):
-        if os.path.exists(candidate):
-            return candidate
-    raise PrefMMTInputError("no label file found", file=root, field="data_dir",
-                            expected=f"{env}.npz, {env}.json, {env}/labels.npz|json or PT's {env}/ folder")
+# PT's `--transformer.*` group -> our PT config (pt_contract.md §6.1); None keeps our preset's value.
+PT_TRANSFORMER_FLAGS = (
+    ("embd_dim", int, "PT model width -> embed_dim (PT itself keeps n_embd at 256)"),
+    ("n_layer", int, "PT's causal transformer layers"),
+    ("n_head", int, "attention heads"),
+    ("use_weighted_sum", bool, "PT's preference attention (ours: on; PT's code: off)"),
+    ("pref_attn_embd_dim", int, "q/k width of the preference attention"),
+    ("train_type", str, "segment score reduction: mean | sum | last"),
+)
+PT_FIELD_NAMES = {"embd_dim": "embed_dim", "train_type": "score_reduction"}
 
 
-def load_label_source(path: str, trust_pickle: bool, query_len: int | None = None):
-    from prefmmt_jax.data import load_labels, load_pt_labels
-    if os.path.isdir(path):
-        ours = [n for n in ("labels.npz", "labels.json") if os.path.isfile(os.path.join(path, n))]
-        if ours:
-            return load_labels(os.path.join(path, ours[0]))
-        # PT's D4RL files do not record T (100 for every D4RL task); --query_len sets it, as in PT
-        return load_pt_labels(path, trust_pickle=trust_pickle, query_len=query_len)
-    return load_labels(path)
+def model_overrides(args, model_type: str) -> dict:
+    """Our config fields set by PT's `--transformer.*` flags (they configure PT only, as in PT)."""
+    given = {field: getattr(args, f"transformer_{field}") for field, _, _ in PT_TRANSFORMER_FLAGS
+             if getattr(args, f"transformer_{field}", None) is not None}
+    if given and model_type != "PT":
+        raise PrefMMTInputError(f"--transformer.{sorted(given)[0]} configures PT (PrefTransformer), not {model_type}",
+                                field="model_type", expected="--model_type PrefTransformer, or no --transformer.* flags")
+    return {PT_FIELD_NAMES.get(k, k): v for k, v in given.items()}
+
+
+def find_dataset_path(args) -> str:
+    """`--dataset`, else `{data_dir}/{env}.hdf5`, else the D4RL file in $D4RL_DATASET_DIR, else
+    the Minari dataset `env`."""
+    from prefmmt_jax.data import minari, sources
+    if args.dataset:
+        return args.dataset
+    beside_labels = os.path.join(args.data_dir, f"{args.env}.hdf5")
+    if os.path.isfile(beside_labels):
+        return beside_labels
+    d4rl_dir = os.environ.get("D4RL_DATASET_DIR")
+    if d4rl_dir and os.path.isdir(d4rl_dir):
+        try:
+            return os.fspath(sources.find_dataset(d4rl_dir, args.env))
+        except PrefMMTInputError:
+            pass
+    if minari.data_dir(args.env) is not None:
+        return args.env
+    raise PrefMMTInputError("no dataset given or found", field="dataset",
+                            expected=f"--dataset FILE_OR_MINARI, {beside_labels}, <$D4RL_DATASET_DIR>/{args.env}.hdf5 "
+                                     f"or the Minari dataset {args.env}")
 
 
 def _atomic_text(path: str, text: str) -> None:
@@ -134,27 +173,38 @@ def plot_curves(path: str, history: list[dict], title: str) -> None:
 
 
 def run(args) -> dict:
-    from prefmmt_jax.data import load_d4rl_hdf5, make_pair_batch, qlearning_dataset, select_queries
+    from prefmmt_jax.data import make_pair_batch, qlearning_dataset, select_queries
+    from prefmmt_jax.data.sources import find_labels, load_label_source, load_offline_dataset
     from prefmmt_jax.models import get_config
+    from prefmmt_jax.provenance import provenance
+    from prefmmt_jax.tracking import RunTracker
     from prefmmt_jax.training import checkpoint as ckpt
     from prefmmt_jax.training.config import canonical_model_name, default_hparams, default_train_config
     from prefmmt_jax.training.reward_model import BEST_MODEL_DIR, CHECKPOINTS_DIR, FINAL_MODEL_DIR
     from prefmmt_jax.training.trainer import fit
 
     model_type = canonical_model_name(args.model_type)
-    dataset_path = args.dataset or os.path.join(args.data_dir, f"{args.env}.hdf5")
-    raw = load_d4rl_hdf5(dataset_path)
+    if args.skip_flag != 0:
+        raise PrefMMTInputError(f"skip_flag {args.skip_flag}: PT uses it only when it samples new queries; "
+                                "here the queries come from the label files", field="skip_flag", expected="0")
+    model_cfg = get_config(model_type, args.preset, **model_overrides(args, model_type))
+    dataset_path = find_dataset_path(args)
+    raw = load_offline_dataset(dataset_path)
     max_steps = args.max_episode_steps or int(raw.get("attrs", {}).get("max_episode_steps", 1000) or 1000)
     qdata = qlearning_dataset(raw, max_episode_steps=max_steps)
-    label_path = _find_labels(args)
+    label_path = args.labels or find_labels(args.data_dir, args.env)
     labels = load_label_source(label_path, args.trust_pickle, args.query_len)
     query_len = labels.query_len if args.query_len is None else args.query_len
     train_labels, held_labels = select_queries(labels, args.num_query, rule=args.selection,
                                                heldout_fraction=args.heldout_fraction, seed=args.data_seed)
-    train_pairs = make_pair_batch(qdata, train_labels, query_len, file=label_path)
-    held_pairs = make_pair_batch(qdata, held_labels, query_len, file=label_path) if len(held_labels) else None
-
-    model_cfg = get_config(model_type, args.preset)
+    # PT's scripted teacher: label_type 1 (ties count as 0.5) for AntMaze, 0 otherwise
+    tie = "half" if "antmaze" in args.env else "segment1"
+    train_pairs = make_pair_batch(qdata, train_labels, query_len, file=label_path, script_tie=tie)
+    held_pairs = (make_pair_batch(qdata, held_labels, query_len, file=label_path, script_tie=tie)
+                  if len(held_labels) else None)
+    if not args.use_human_label:  # PT's --use_human_label False: the same pairs, scripted labels
+        for pairs in (train_pairs, held_pairs or {}):
+            pairs["labels"] = pairs["script_labels"]
     train_cfg = default_train_config(model_type, batch_size=args.batch_size, n_epochs=args.n_epochs,
                                      query_len=query_len, num_query=len(train_labels), eval_every=args.eval_every,
                                      ckpt_every=args.ckpt_every, early_stop=args.early_stop,
@@ -162,15 +212,21 @@ def run(args) -> dict:
     overrides = {k: v for k, v in (("lr", args.lr), ("weight_decay", args.weight_decay)) if v is not None}
     hparams = default_hparams(model_type, **overrides)
 
-    run_dir = os.path.join(args.output_dir, args.env, model_type, f"s{args.seed}")
-    os.makedirs(run_dir, exist_ok=True)
+    run_dir = os.path.join(args.output_dir, args.env, model_type, *([args.comment] if args.comment else []),
+                           f"s{args.seed}")
+    tracker = RunTracker(run_dir, {"args": vars(args), "model_config": model_cfg, "train_config": train_cfg,
+                                   "hparams": hparams.to_dict(), "dataset": dataset_path, "labels": label_path},
+                         backend=args.logger, columns=METRIC_COLUMNS, step_key="epoch", restart_on="epoch",
+                         project=args.wandb_project, name=f"{args.env}-{model_type}-s{args.seed}")
     obs_dim, act_dim = int(train_pairs["observations"].shape[-1]), int(train_pairs["actions"].shape[-1])
     print(f"[train_reward] {model_type} ({args.preset}) on {args.env}: {len(train_labels)} train / "
           f"{len(held_labels)} held-out pairs, T={query_len}, obs {obs_dim}, act {act_dim}, "
           f"{train_cfg.steps_per_epoch} steps/epoch, {args.n_epochs} epochs -> {run_dir}", flush=True)
     start = time.time()
-    result = fit(model_cfg, train_cfg, hparams, train_pairs, held_pairs, seed=args.seed,
-                 ckpt_dir=os.path.join(run_dir, CHECKPOINTS_DIR), progress=not args.no_progress)
+    with tracker:
+        result = fit(model_cfg, train_cfg, hparams, train_pairs, held_pairs, seed=args.seed,
+                     ckpt_dir=os.path.join(run_dir, CHECKPOINTS_DIR), progress=not args.no_progress,
+                     on_eval=tracker.log)
     seconds = time.time() - start
     ckpt.save_reward_model(os.path.join(run_dir, BEST_MODEL_DIR), model_cfg, result.best_params, obs_dim, act_dim,
                            query_len=query_len, info={"epoch": int(result.best_epoch), "selection_loss": result.best_loss})
@@ -184,7 +240,8 @@ def run(args) -> dict:
                "hparams": hparams.to_dict(), "best_epoch": int(result.best_epoch),
                "best_selection_loss": result.best_loss, "epochs_done": int(result.state.epoch),
                "stopped_early": result.stopped_early, "seconds_this_call": seconds,
-               "selection_metric": "eval_loss" if held_pairs is not None else "train_loss"}
+               "selection_metric": "eval_loss" if held_pairs is not None else "train_loss",
+               "labels_used": "file" if args.use_human_label else "scripted", "provenance": provenance()}
     write_metrics(run_dir, result.history, summary)
     if result.history:
         plot_curves(os.path.join(run_dir, "learning_curves.png"), result.history, f"{model_type} {args.env}")
@@ -200,13 +257,10 @@ def run(args) -> dict:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
+    def train(args) -> int:
         run(args)
-    except PrefMMTInputError as exc:
-        print(f"prefmmt-train-reward: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+        return 0
+    return cli.run_main(build_parser(), train, argv)
 
 
 if __name__ == "__main__":

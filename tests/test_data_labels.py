@@ -238,7 +238,7 @@ def test_select_split_disjoint_and_deterministic():
         select_queries(labels, 10, rule="first_k")
 
 
-# --------------------------------------------------------------------------- human_labels.fetch
+# --------------------------------------------------------------------------- prefmmt_jax.labels_fetch
 
 def _build_pt_tarball(tmp_path, break_task=False):
     """A small tarball with PT's repository layout plus junk and hostile members."""
@@ -269,7 +269,7 @@ def _build_pt_tarball(tmp_path, break_task=False):
 
 
 def test_fetch_from_local_tarball(tmp_path):
-    from human_labels import fetch
+    from prefmmt_jax import labels_fetch as fetch
     tar_path = _build_pt_tarball(tmp_path)
     out = tmp_path / "out"
     assert fetch.main(["--url", tar_path.as_uri(), "--out", str(out)]) == 0
@@ -289,7 +289,7 @@ def test_fetch_from_local_tarball(tmp_path):
 
 
 def test_fetch_errors_are_clear(tmp_path, capsys):
-    from human_labels import fetch
+    from prefmmt_jax import labels_fetch as fetch
     broken = _build_pt_tarball(tmp_path, break_task=True)
     out = tmp_path / "out"
     assert fetch.main(["--url", broken.as_uri(), "--out", str(out)]) == 2

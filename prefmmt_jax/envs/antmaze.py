@@ -38,10 +38,10 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from prefmmt_jax.envs.base import EnvState, MjxEnv, MjxSolverConfig, as_float
 from prefmmt_jax.envs.maze import Maze, MazeArrays, cells_to_array, maze_pair
+from prefmmt_jax.envs.mjx_import import mjx
 from prefmmt_jax.errors import PrefMMTInputError
 
 ASSET_XML = os.path.join(os.path.dirname(__file__), "assets", "antmaze_ant.xml")

@@ -29,8 +29,8 @@ import jax
 import jax.numpy as jnp
 import mujoco
 from flax import struct
-from mujoco import mjx
 
+from prefmmt_jax.envs.mjx_import import IMPORT_MESSAGES, mjx, warp_available
 from prefmmt_jax.errors import PrefMMTInputError
 
 
@@ -202,6 +202,9 @@ class MjxSolverConfig:
         if not (isinstance(self.warp_lanes, int) and self.warp_lanes >= 1):
             raise PrefMMTInputError(f"warp_lanes must be a positive int, got {self.warp_lanes!r}",
                                     field="warp_lanes", expected="the vmapped batch size (>= 1)")
+        if self.impl == "warp" and not warp_available():
+            raise PrefMMTInputError(f"MJX's Warp backend is not available ({IMPORT_MESSAGES or 'no warp'})",
+                                    field="impl", expected='pip install "prefmmt_jax[warp]" on an NVIDIA GPU')
         return model
 
 

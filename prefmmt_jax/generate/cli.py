@@ -1,55 +1,73 @@
-"""``python -m prefmmt_jax.generate.cli --preset tiny|full [--tasks ...] [--out DIR]``.
+"""``prefmmt-datasets --preset tiny|full [--tasks a,b] [--cache_dir DIR] [--minari_dir DIR]``
+(``python -m prefmmt_jax.generate.cli``).
 
 Builds the datasets, references and labels of the given tasks (default: the 8 non-AntMaze Table 1
-tasks) into ``<out>/<preset>/`` (``out`` defaults to ``$PREFMMT_DATA`` or ``~/.cache/prefmmt_jax``).
-Resumable: finished pieces (listed in ``manifest.json`` with their recipe hash) are skipped.
+tasks) into ``<cache_dir>/<preset>/`` (``cache_dir`` defaults to ``$PREFMMT_DATA`` or
+``~/.cache/prefmmt_jax``). Resumable: finished pieces (listed in ``manifest.json`` with their
+recipe hash) are skipped. ``--minari_dir`` also exports every dataset as the Minari dataset
+``prefmmt/<preset>/<env id>`` (reference scores in its metadata). Prints a JSON summary on stdout.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
 import time
 
+from prefmmt_jax import cli_common as cli
 from prefmmt_jax.generate.presets import PRESETS
 
 
-def parse_args(argv=None):
+
+def build_parser() -> cli.Parser:
     from prefmmt_jax.generate.api import TABLE1_TASKS
     from prefmmt_jax.generate.locomotion import MJX_IMPLS
 
-    p = argparse.ArgumentParser(prog="prefmmt-datasets", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
-    p.add_argument("--tasks", nargs="+", default=list(TABLE1_TASKS),
+    p = cli.Parser("prefmmt-datasets", description=__doc__)
+    p.add_argument("--preset", choices=sorted(PRESETS), default="tiny", help="dataset sizes")
+    p.add_argument("--tasks", **cli.list_arg(str, "task"), default=tuple(TABLE1_TASKS),
                    help="Table 1 task names (hopper-medium-replay, sweep-into, ...), hopper/walker2d, or antmaze-*")
-    p.add_argument("--out", default=None, help="cache dir (default $PREFMMT_DATA or ~/.cache/prefmmt_jax)")
-    p.add_argument("--mjx-impl", choices=MJX_IMPLS, default="jax",
+    cli.add_cache_dir(p, "--out")
+    p.add_argument("--mjx_impl", choices=MJX_IMPLS, default="jax",
                    help="MJX backend of the hopper / walker2d data (warp: needs warp-lang; faster on a GPU)")
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--no-compile-cache", action="store_true",
-                   help="do not use a persistent jax compilation cache under <out>/jax_cache")
-    return p.parse_args(argv)
+    p.add_argument("--minari_dir", default=None,
+                   help="also export every dataset as a Minari dataset under this root (e.g. ~/.minari/datasets)")
+    p.add_argument("--no_progress", action="store_true", help="no progress bars")
+    p.add_argument("--no_compile_cache", action="store_true",
+                   help="do not use a persistent jax compilation cache under <cache_dir>/jax_cache")
+    return p
+
+
+def parse_args(argv=None):
+    return build_parser().parse_args(argv)
 
 
 def main(argv=None) -> int:
-    args = parse_args(argv)
+    return cli.run_main(build_parser(), run, argv)
+
+
+def run(args) -> int:
     from prefmmt_jax.generate.api import build
     from prefmmt_jax.paths import data_cache_dir
 
-    out = args.out or os.fspath(data_cache_dir())
+    out = args.cache_dir or os.fspath(data_cache_dir())
     if not args.no_compile_cache:
         import jax
         # MJX functions take 20-60 s to compile on CPU; a persistent cache makes reruns start fast.
         jax.config.update("jax_compilation_cache_dir", os.path.join(out, "jax_cache"))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     start = time.time()
-    results = build(args.preset, args.tasks, out, progress=not args.no_progress, mjx_impl=args.mjx_impl)
+    results = build(args.preset, list(args.tasks), out, progress=not args.no_progress, mjx_impl=args.mjx_impl)
+    minari_ids = {}
+    if args.minari_dir:
+        from prefmmt_jax.generate.export import export_minari
+        minari_ids = {k: export_minari(v, args.preset, args.minari_dir) for k, v in results.items()}
     summary = {"preset": args.preset, "out": os.path.join(out, args.preset), "seconds": round(time.time() - start, 1),
                "tasks": {k: {"hdf5": v.get("hdf5"), "labels": {t: v["labels"][t]["pt_dir"]
                                                               for t in ("synthetic", "scripted")}
                              if "labels" in v else None} for k, v in results.items()}}
+    if minari_ids:
+        summary["minari"] = {"root": args.minari_dir, "datasets": minari_ids}
     print(json.dumps(summary, indent=1))
     return 0
 

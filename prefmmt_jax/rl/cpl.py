@@ -280,7 +280,7 @@ def policy_fn(state: CPLState) -> Callable[[jax.Array], jax.Array]:
     return lambda obs: actor.deterministic(params, obs)
 
 
-def _train(update, state, n_steps, eval_fn, eval_every, chunk_size, progress, desc):
+def _train(update, state, n_steps, eval_fn, eval_every, chunk_size, progress, desc, on_eval=None):
     cfg = state.config
     if cfg.bc_steps > 0:
         state, _, _ = drive_chunks(lambda s, n: update(s, n, "bc"), state, cfg.bc_steps, None, None,
@@ -289,26 +289,28 @@ def _train(update, state, n_steps, eval_fn, eval_every, chunk_size, progress, de
     chunk = min(chunk_size, eval_every) if eval_every else chunk_size
     evaluate = None if eval_fn is None else (lambda s: eval_fn(s.actor.params))
     state, history, _ = drive_chunks(lambda s, n: update(s, n, "cpl"), state, n_steps, eval_every,
-                                     evaluate, chunk, progress, desc)
+                                     evaluate, chunk, progress, desc, on_eval)
     return state, history
 
 
 def train_cpl(config: CPLConfig, hparams: CPLHparams, pairs: Mapping[str, jax.Array], key,
               eval_fn: Optional[Callable] = None, eval_every: int = 5000, n_steps: Optional[int] = None,
-              chunk_size: int = 5000, progress: bool = True):
+              chunk_size: int = 5000, progress: bool = True, on_eval: Optional[Callable] = None):
     """One CPL run (optional BC pre-training first). `eval_fn(actor_params) -> score`.
-    Returns (state, history [(step, score)]), steps counted in the CPL phase."""
+    Returns (state, history [(step, score)]), steps counted in the CPL phase; `on_eval(row)` at
+    every evaluation (see `iql.drive_chunks`)."""
     n_steps = config.max_steps if n_steps is None else int(n_steps)
     state = init_state(config, hparams, key, pairs["observations"].shape[-1], pairs["actions"].shape[-1])
     return _train(lambda s, n, ph: update_chunk(s, pairs, n, ph), state, n_steps, eval_fn, eval_every,
-                  chunk_size, progress, "CPL")
+                  chunk_size, progress, "CPL", on_eval)
 
 
 def train_cpl_runs(config: CPLConfig, hparams: CPLHparams, pairs: Mapping[str, jax.Array], keys,
                    eval_fn: Optional[Callable] = None, eval_every: int = 5000,
-                   n_steps: Optional[int] = None, chunk_size: int = 5000, progress: bool = True):
+                   n_steps: Optional[int] = None, chunk_size: int = 5000, progress: bool = True,
+                   on_eval: Optional[Callable] = None):
     """R vmapped CPL runs; `eval_fn(actor_params with a leading run axis) -> scores [R]`."""
     n_steps = config.max_steps if n_steps is None else int(n_steps)
     states = init_runs(keys, hparams, config, pairs["observations"].shape[-1], pairs["actions"].shape[-1])
     return _train(lambda s, n, ph: update_runs(s, pairs, n, ph), states, n_steps, eval_fn, eval_every,
-                  chunk_size, progress, f"CPL x{keys.shape[0]}")
+                  chunk_size, progress, f"CPL x{keys.shape[0]}", on_eval)

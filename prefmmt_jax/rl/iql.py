@@ -411,10 +411,26 @@ def policy_fn(state: IQLState) -> Callable[[jax.Array], jax.Array]:
     return lambda obs: actor.deterministic(params, obs)
 
 
+def _eval_row(step: int, score, metrics) -> dict:
+    """One tracking row: scalars as floats, a vector (vmapped runs) as its mean plus one column per run."""
+    row = {"step": int(step)}
+    for key, value in [("score", score)] + sorted((metrics or {}).items()):
+        value = np.asarray(jax.device_get(value), dtype=np.float64)
+        if value.ndim == 0:
+            row[key] = float(value)
+        else:
+            row[key] = float(value.mean())
+            row.update({f"{key}_run{i}": float(v) for i, v in enumerate(value.reshape(-1))})
+    return row
+
+
 def drive_chunks(update: Callable, state, n_steps: int, eval_every: Optional[int],
-                 eval_fn: Optional[Callable], chunk_size: int, progress: bool, desc: str):
+                 eval_fn: Optional[Callable], chunk_size: int, progress: bool, desc: str,
+                 on_eval: Optional[Callable] = None):
     """Alternate fused chunks and evaluations; evaluations at eval_every, 2*eval_every, ...
-    (IQL's `i % eval_interval == 0` for i >= 1). Returns (state, history [(step, score)], metrics)."""
+    (IQL's `i % eval_interval == 0` for i >= 1). Returns (state, history [(step, score)], metrics).
+    `on_eval(row)` gets {"step", "score", <last chunk's metrics>} at every evaluation (e.g. a
+    `prefmmt_jax.tracking.RunTracker.log`)."""
     from tqdm.auto import tqdm
 
     boundaries = set(range(chunk_size, n_steps + 1, chunk_size)) | {n_steps}
@@ -430,13 +446,17 @@ def drive_chunks(update: Callable, state, n_steps: int, eval_every: Optional[int
                 score = eval_fn(state)
                 history.append((done, score))
                 bar.set_postfix(score=np.round(np.asarray(score), 2).tolist())
+                if on_eval is not None:
+                    on_eval(_eval_row(done, score, metrics))
     return state, history, metrics
 
 
 def train_iql(config: IQLConfig, hparams: IQLHparams, dataset: Mapping[str, jax.Array],
               key: jax.Array, eval_fn: Optional[Callable] = None, eval_every: int = 5000,
-              n_steps: Optional[int] = None, chunk_size: int = 5000, progress: bool = True):
-    """One IQL run. `eval_fn(actor_params) -> score` is called every `eval_every` updates.
+              n_steps: Optional[int] = None, chunk_size: int = 5000, progress: bool = True,
+              on_eval: Optional[Callable] = None):
+    """One IQL run. `eval_fn(actor_params) -> score` is called every `eval_every` updates
+    (`on_eval(row)`: see `drive_chunks`).
 
     Returns (final state, history [(step, score)]). Chunk lengths take at most two distinct values
     when eval_every divides n_steps, so the chunk compiles once or twice.
@@ -450,14 +470,15 @@ def train_iql(config: IQLConfig, hparams: IQLHparams, dataset: Mapping[str, jax.
     chunk = min(chunk_size, eval_every) if eval_every else chunk_size
     evaluate = None if eval_fn is None else (lambda s: eval_fn(s.actor.params))
     state, history, _ = drive_chunks(lambda s, n: update_chunk(s, dataset, n), state, n_steps,
-                                     eval_every, evaluate, chunk, progress, "IQL")
+                                     eval_every, evaluate, chunk, progress, "IQL", on_eval)
     return state, history
 
 
 def train_iql_runs(config: IQLConfig, hparams: IQLHparams, dataset: Mapping[str, jax.Array],
                    keys: jax.Array, eval_fn: Optional[Callable] = None, eval_every: int = 5000,
                    n_steps: Optional[int] = None, chunk_size: int = 5000,
-                   per_run_keys: Sequence[str] = (), progress: bool = True):
+                   per_run_keys: Sequence[str] = (), progress: bool = True,
+                   on_eval: Optional[Callable] = None):
     """R vmapped runs. `eval_fn(actor_params with a leading run axis) -> scores [R]`."""
     n_steps = config.max_steps if n_steps is None else int(n_steps)
     obs_dim, act_dim = dataset["observations"].shape[-1], dataset["actions"].shape[-1]
@@ -466,5 +487,5 @@ def train_iql_runs(config: IQLConfig, hparams: IQLHparams, dataset: Mapping[str,
     evaluate = None if eval_fn is None else (lambda s: eval_fn(s.actor.params))
     states, history, _ = drive_chunks(lambda s, n: update_runs(s, dataset, n, per_run_keys), states,
                                       n_steps, eval_every, evaluate, chunk, progress,
-                                      f"IQL x{keys.shape[0]}")
+                                      f"IQL x{keys.shape[0]}", on_eval)
     return states, history

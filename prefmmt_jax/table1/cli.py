@@ -1,46 +1,54 @@
-"""``python -m prefmmt_jax.table1.cli [--quick] [--seeds 0,1] [--tasks a,b] [--methods X,Y]``
+"""``prefmmt-table1 [--quick] [--seeds 0,1] [--tasks a,b] [--methods X,Y]`` (``python -m prefmmt_jax.table1.cli``)
 
 Runs (or resumes) Table 1 and writes ``results/table1.{jsonl,md,csv,tex}`` and per-task learning
 curves.  ``--quick`` is the small CPU preset (``make reproduce-table1 QUICK=1``); the default is the
 paper's protocol.  Data: ``--data_source auto`` uses the real D4RL HDF5 files + PT's human labels
 when both ``--d4rl_dir`` (or ``D4RL_DATASET_DIR``) and ``--labels_dir`` are given, else the
 project's own generated datasets and labels; MetaWorld rows always use generated data.
-``--render_only`` rebuilds the tables and plots from the records without training.
+``--render_only`` rebuilds the tables and plots from the records without training. The results
+folder also gets ``config.json`` at the start and a ``metrics.csv`` row per evaluation of every
+run (``--logger tensorboard|wandb`` sends them there too).
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
 
+from prefmmt_jax import cli_common as cli
 from prefmmt_jax.table1 import config as tcfg
 
+METRIC_COLUMNS = ("task", "method", "seed", "step", "score", "mean_return", "success_rate")
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m prefmmt_jax.table1.cli",
-                                description="Reproduce Table 1 of the PrefMMT paper (resumable).")
+
+def build_parser() -> cli.Parser:
+    p = cli.Parser("prefmmt-table1", description=__doc__)
     p.add_argument("--quick", action="store_true", help="small CPU preset (a few tasks, tiny models)")
-    p.add_argument("--seeds", help="comma-separated seeds, e.g. 0,1,2,3,4")
-    p.add_argument("--tasks", help="comma-separated tasks, e.g. hopper-medium-replay,drawer-open "
-                                   f"(known: {', '.join(tcfg.TASKS)})")
-    p.add_argument("--methods", help=f"comma-separated methods (known: {', '.join(tcfg.METHODS)})")
+    p.add_argument("--seeds", **cli.list_arg(int, "seed"), default=None,
+                   help="seeds, e.g. 0,1,2,3,4 (default: the preset's)")
+    p.add_argument("--tasks", **cli.list_arg(str, "task"), default=None,
+                   help=f"tasks, e.g. hopper-medium-replay,drawer-open (known: {', '.join(tcfg.TASKS)})")
+    p.add_argument("--methods", **cli.list_arg(str, "method"), default=None,
+                   help=f"methods (known: {', '.join(tcfg.METHODS)})")
     p.add_argument("--results_dir", default=None, help="where table1.jsonl and the tables go (default results)")
-    p.add_argument("--data_source", choices=tcfg.SOURCES, default=None)
+    p.add_argument("--data_source", choices=tcfg.SOURCES, default=None, help="default: auto")
     p.add_argument("--data_preset", default=None, help="preset of the generated datasets (tiny | full)")
-    p.add_argument("--d4rl_dir", default=None, help="folder of D4RL HDF5 files (default $D4RL_DATASET_DIR)")
-    p.add_argument("--labels_dir", default=None, help="folder of PT's human labels")
+    p.add_argument("--d4rl_dir", default=None,
+                   help="folder of D4RL HDF5 files or Minari datasets named by D4RL id (default $D4RL_DATASET_DIR)")
+    p.add_argument("--labels_dir", default=None,
+                   help="folder of PT's human labels (<id>/) or Uni-RLHF's (<id>_human_labels/)")
     p.add_argument("--trust_pickle", action="store_true", help="allow reading PT's pickled label files")
-    p.add_argument("--cache_dir", default=None, help="cache of generated data (default $PREFMMT_DATA)")
-    p.add_argument("--iql_updates", type=int, default=None)
-    p.add_argument("--reward_epochs", type=int, default=None)
+    cli.add_cache_dir(p)
+    p.add_argument("--iql_updates", type=int, default=None, help="IQL updates per run (default: the preset's)")
+    p.add_argument("--reward_epochs", type=int, default=None, help="reward-model epochs (default: the preset's)")
     p.add_argument("--seq_len", type=int, default=None, help="relabel window length (PT default 25)")
     p.add_argument("--iql_compute_dtype", choices=tcfg.IQL_DTYPES, default=None,
                    help="IQL's dense layers (bfloat16: faster on a GPU, other numbers)")
     p.add_argument("--iql_adam_moments", choices=tcfg.IQL_DTYPES, default=None,
                    help="IQL's Adam moments (bfloat16: stochastic rounding, faster when vmapped)")
     p.add_argument("--render_only", action="store_true", help="only rebuild tables/plots from the records")
-    p.add_argument("--no_progress", action="store_true")
+    p.add_argument("--no_progress", action="store_true", help="no progress bars")
+    cli.add_logger(p)
     p.add_argument("--no_compile_cache", action="store_true",
                    help="do not use jax's persistent compilation cache (<data cache>/jax_cache)")
     return p
@@ -48,8 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args) -> tcfg.Table1Config:
     overrides = {}
-    for name, kind in (("seeds", int), ("tasks", str), ("methods", str)):
-        value = tcfg.parse_list(getattr(args, name), kind)
+    for name in ("seeds", "tasks", "methods"):
+        value = getattr(args, name)
         if value is not None:
             if name == "tasks":
                 value = tuple(tcfg.task_spec(t).name for t in value)
@@ -79,7 +87,10 @@ def enable_compile_cache(cfg: tcfg.Table1Config) -> str:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    return cli.run_main(build_parser(), run, argv)
+
+
+def run(args) -> int:
     from prefmmt_jax.parallel import is_main_process, maybe_initialize_distributed
     maybe_initialize_distributed()
     cfg = config_from_args(args)
@@ -91,8 +102,11 @@ def main(argv=None) -> int:
         runner.write_outputs_for(cfg, runner.selected_records(cfg), log=log)
         return 0
     from prefmmt_jax.table1.stages import real_stages
+    from prefmmt_jax.tracking import RunTracker
     t0 = time.time()
-    runner.run_table1(cfg, real_stages(), progress=not args.no_progress, log=log)
+    with RunTracker(cfg.results_dir, {"table1": cfg.to_dict()}, backend=args.logger, columns=METRIC_COLUMNS,
+                    project=args.wandb_project, name=f"table1-{cfg.preset}", enabled=is_main_process()) as tracker:
+        runner.run_table1(cfg, real_stages(on_eval=tracker.log), progress=not args.no_progress, log=log)
     log(f"Table 1 ({cfg.preset}) done in {time.time() - t0:.0f} s")
     return 0
 

@@ -8,6 +8,7 @@ rollouts vmapped over runs x episodes (MJX) or one batched MetaWorld env per run
 """
 from __future__ import annotations
 
+import functools
 import pathlib
 from typing import Sequence
 
@@ -30,31 +31,20 @@ _IQL_TAG, _EVAL_TAG, _CPL_TAG = 101, 202, 303
 
 # ----------------------------------------------------------------------------- data
 def d4rl_file(d4rl_dir: str, d4rl_id: str) -> pathlib.Path:
-    """The HDF5 of a D4RL id in ``d4rl_dir``: ``<id>.hdf5`` or D4RL's own download name."""
-    root = pathlib.Path(d4rl_dir)
-    stem = d4rl_id.removesuffix("-v2")
-    candidates = [f"{d4rl_id}.hdf5", f"{stem.replace('-', '_')}-v2.hdf5", f"{stem}.hdf5"]
-    if stem.startswith("antmaze"):
-        _, size, kind = stem.split("-")
-        maze = {"medium": "big", "large": "hardest"}[size]
-        multigoal = "True" if kind == "diverse" else "False"
-        candidates.append(f"Ant_maze_{maze}-maze_noisy_multistart_True_multigoal_{multigoal}_sparse_fixed.hdf5")
-    for name in candidates:
-        if (root / name).is_file():
-            return root / name
-    raise PrefMMTInputError(f"no HDF5 for {d4rl_id} in {root}", file=str(root), field="d4rl_dir",
-                            expected="one of " + ", ".join(candidates))
+    """The data of a D4RL id in ``d4rl_dir`` (``data.sources.find_dataset``: HDF5 or Minari)."""
+    from prefmmt_jax.data.sources import find_dataset
+    return find_dataset(d4rl_dir, d4rl_id)
 
 
 def load_task(cfg: Table1Config, spec: TaskSpec) -> TaskData:
-    from prefmmt_jax.data import d4rl, labels as labels_mod
+    from prefmmt_jax.data import d4rl, labels as labels_mod, sources
 
     source = cfg.source_for(spec.name)
     info = {}
     if source == "pt_d4rl":
         path = d4rl_file(cfg.d4rl_dir, spec.d4rl_id)
-        raw = d4rl.load_d4rl_hdf5(path)
-        labels = labels_mod.load_pt_labels(pathlib.Path(cfg.labels_dir) / spec.d4rl_id,
+        raw = sources.load_offline_dataset(path)
+        labels = sources.load_label_source(sources.find_labels(cfg.labels_dir, spec.d4rl_id),
                                            trust_pickle=cfg.trust_pickle)
         info.update(hdf5=str(path), reference_source="d4rl", reference_path=None)
     else:
@@ -236,8 +226,9 @@ def _eval_points(total: int, every: int) -> list[int]:
 
 # ----------------------------------------------------------------------------- IQL
 def train_iql(cfg: Table1Config, data: TaskData, rewards: np.ndarray, seeds: Sequence[int],
-              names: Sequence[str]) -> list[RunResult]:
-    """All runs of a task in one vmapped IQL program, its run axis sharded over the devices."""
+              names: Sequence[str], on_eval=None) -> list[RunResult]:
+    """All runs of a task in one vmapped IQL program, its run axis sharded over the devices.
+    ``on_eval(row)`` receives one row per run and evaluation (a ``RunTracker.log``)."""
     from prefmmt_jax.rl import iql, replay
 
     settings = cfg.iql_settings(data.spec.name)
@@ -257,7 +248,7 @@ def train_iql(cfg: Table1Config, data: TaskData, rewards: np.ndarray, seeds: Seq
     actor = iql.actor_def(iql_cfg, data.act_dim)
     histories, extras, metrics = _train_and_evaluate(
         cfg, data, actor, lambda st, n: iql.update_runs(st, dataset, n, per_run_keys=("rewards",)),
-        states, cfg.iql_updates, seeds, n_real, f"IQL {data.spec.name} x{n_real} runs")
+        states, cfg.iql_updates, seeds, n_real, f"IQL {data.spec.name} x{n_real} runs", names, on_eval)
     final_metrics = jax.device_get(par.unpad(metrics, n_real))
     out = []
     for r in range(n_real):
@@ -269,7 +260,7 @@ def train_iql(cfg: Table1Config, data: TaskData, rewards: np.ndarray, seeds: Seq
 
 
 def _train_and_evaluate(cfg: Table1Config, data: TaskData, actor, update, states, total: int,
-                        seeds: Sequence[int], n_real: int, desc: str):
+                        seeds: Sequence[int], n_real: int, desc: str, names: Sequence[str] = (), on_eval=None):
     """Run `update(states, n)` in chunks up to `total` updates, evaluating every run's deterministic
     policy at the task's evaluation points. Returns per-run histories [(step, score)], per-run
     evaluation details and the metrics of the last chunk (still padded)."""
@@ -297,13 +288,16 @@ def _train_and_evaluate(cfg: Table1Config, data: TaskData, actor, update, states
                 for r in range(n_real):
                     histories[r].append((stop, scores[r]))
                     extras[r].append(ext[r])
+                    if on_eval is not None:
+                        on_eval(dict(task=data.spec.name, method=names[r], seed=int(seeds[r]), step=stop,
+                                     score=scores[r], **ext[r]))
                 bar.set_postfix(mean_score=f"{np.mean(scores):.1f}")
     evaluator.close()
     return histories, extras, metrics
 
 
 # ----------------------------------------------------------------------------- CPL
-def train_cpl(cfg: Table1Config, data: TaskData, queries, seeds: Sequence[int]) -> list[RunResult]:
+def train_cpl(cfg: Table1Config, data: TaskData, queries, seeds: Sequence[int], on_eval=None) -> list[RunResult]:
     """CPL on the same preference pairs, vmapped over seeds (sharded like IQL), evaluated like IQL."""
     from prefmmt_jax.rl import cpl
 
@@ -320,7 +314,7 @@ def train_cpl(cfg: Table1Config, data: TaskData, queries, seeds: Sequence[int]) 
     actor = cpl.actor_def(cpl_cfg, data.act_dim)
     histories, extras, metrics = _train_and_evaluate(
         cfg, data, actor, lambda st, n: cpl.update_runs(st, pairs, n), states, cfg.cpl_updates, seeds,
-        n_real, f"CPL {data.spec.name} x{n_real} runs")
+        n_real, f"CPL {data.spec.name} x{n_real} runs", ("CPL",) * n_real, on_eval)
     final_metrics = jax.device_get(par.unpad(metrics, n_real))
     return [RunResult(histories[r][-1][1], tuple(histories[r]),
                       {"final_eval": extras[r][-1], "eval_details": extras[r],
@@ -329,7 +323,9 @@ def train_cpl(cfg: Table1Config, data: TaskData, queries, seeds: Sequence[int]) 
             for r in range(n_real)]
 
 
-def real_stages() -> Stages:
+def real_stages(on_eval=None) -> Stages:
+    """The package's stages; ``on_eval(row)`` gets every evaluation of every IQL / CPL run."""
     return Stages(load_task=load_task, select_queries=select_queries, train_reward=train_reward,
                   checkpoint_ready=checkpoint_ready, relabel=relabel, oracle_rewards=oracle_rewards,
-                  train_iql=train_iql, train_cpl=train_cpl)
+                  train_iql=functools.partial(train_iql, on_eval=on_eval),
+                  train_cpl=functools.partial(train_cpl, on_eval=on_eval))

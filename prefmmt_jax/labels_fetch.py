@@ -1,4 +1,5 @@
-"""Download PT's real human labels: `python -m human_labels.fetch --url URL --out DIR`.
+"""Download PT's real human labels: `prefmmt-fetch-labels --out DIR [--url URL]`
+(`python -m prefmmt_jax.labels_fetch`, `make fetch-labels`).
 
 Fetches the Preference Transformer repository tarball (MIT), takes ONLY the data files under
 `human_label/<task>/` (`indices_num*`, `indices_2_num*`, `label_human`), checks that every task
@@ -9,7 +10,6 @@ we validated, so absolute paths, '..', links and devices cannot escape DIR.
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os
@@ -21,6 +21,7 @@ import tempfile
 import urllib.error
 import urllib.request
 
+from prefmmt_jax import cli_common as cli
 from prefmmt_jax.data.atomic import atomic_write_bytes, replace_dir
 from prefmmt_jax.data.labels import load_pt_labels
 from prefmmt_jax.errors import PrefMMTInputError
@@ -153,22 +154,25 @@ def fetch(url: str, out: str, tasks: list[str] | None = None, timeout: float = 6
         shutil.rmtree(staging, ignore_errors=True)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def build_parser() -> cli.Parser:
+    parser = cli.Parser("prefmmt-fetch-labels", description=__doc__)
     parser.add_argument("--url", default=DEFAULT_URL, help="PT repository tarball (http(s):// or file://)")
     parser.add_argument("--out", required=True, help="folder that receives one sub-folder per task")
-    parser.add_argument("--tasks", nargs="*", default=None, help="only these tasks (default: all)")
+    parser.add_argument("--tasks", **cli.list_arg(str, "task"), default=None, help="only these tasks (default: all)")
     parser.add_argument("--timeout", type=float, default=60.0, help="network timeout in seconds")
-    args = parser.parse_args(argv)
-    try:
-        summary = fetch(args.url, args.out, args.tasks, args.timeout)
-    except FetchError as exc:
-        print(f"human_labels.fetch: error: {exc}", file=sys.stderr)
-        return 2
+    return parser
+
+
+def run(args) -> int:
+    summary = fetch(args.url, args.out, list(args.tasks) if args.tasks else None, args.timeout)
     for task, n in sorted(summary["tasks"].items()):
         print(f"{task}: {n} labels")
     print(f"wrote {len(summary['tasks'])} task folders to {os.path.abspath(args.out)}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return cli.run_main(build_parser(), run, argv, input_errors=(FetchError,))
 
 
 if __name__ == "__main__":
