@@ -10,7 +10,7 @@ PT_LABELS_URL ?= https://github.com/csmile-1006/PreferenceTransformer/archive/f7
 .PHONY: install test reproduce-table1 datasets datasets-tiny fetch-labels bench bench-quick
 
 install:
-	$(PYTHON) -m pip install -c constraints/cpu.txt -e ".[test,envs]"
+	$(PYTHON) -m pip install -c constraints/cpu.txt -e ".[test,envs,minari,tracking]"
 
 test:
 	$(PYTHON) -m pytest -q tests
@@ -22,14 +22,14 @@ reproduce-table1:
 	  $(if $(D4RL_DIR),--d4rl_dir $(D4RL_DIR)) $(if $(LABELS_DIR),--labels_dir $(LABELS_DIR) --trust_pickle)
 
 datasets:
-	$(PYTHON) -m prefmmt_jax.generate.cli --preset $(PRESET) $(if $(MJX_IMPL),--mjx-impl $(MJX_IMPL))
+	$(PYTHON) -m prefmmt_jax.generate.cli --preset $(PRESET) $(if $(MJX_IMPL),--mjx_impl $(MJX_IMPL))
 
 datasets-tiny:
 	$(PYTHON) -m prefmmt_jax.generate.cli --preset tiny
 
 # PT's human labels (MIT) on a machine with internet, into human_labels/pt/.
 fetch-labels:
-	$(PYTHON) -m human_labels.fetch --url $(PT_LABELS_URL) --out human_labels/pt
+	$(PYTHON) -m prefmmt_jax.labels_fetch --url $(PT_LABELS_URL) --out human_labels/pt
 
 # GPU benchmarks (run on a GPU machine; numbers go to BENCHMARKS.md with card, command and date).
 BENCHES = bench_reward_training bench_iql bench_mjx_envs bench_antmaze bench_sac bench_datasets bench_sharding

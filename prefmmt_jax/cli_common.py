@@ -34,7 +34,7 @@ from typing import Any, Callable, Sequence
 from prefmmt_jax.errors import PrefMMTInputError
 
 EXIT_USAGE = 2
-CACHE_DIR_HELP = "cache of generated data (default: $PREFMMT_DATA or ~/.cache/prefmmt_jax)"
+CACHE_DIR_HELP = "cache of generated data; None: $PREFMMT_DATA or ~/.cache/prefmmt_jax"
 
 
 def one_line(text: Any) -> str:

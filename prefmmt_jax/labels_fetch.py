@@ -158,7 +158,7 @@ def build_parser() -> cli.Parser:
     parser = cli.Parser("prefmmt-fetch-labels", description=__doc__)
     parser.add_argument("--url", default=DEFAULT_URL, help="PT repository tarball (http(s):// or file://)")
     parser.add_argument("--out", required=True, help="folder that receives one sub-folder per task")
-    parser.add_argument("--tasks", **cli.list_arg(str, "task"), default=None, help="only these tasks (default: all)")
+    parser.add_argument("--tasks", **cli.list_arg(str, "task"), default=None, help="only these tasks; None: all")
     parser.add_argument("--timeout", type=float, default=60.0, help="network timeout in seconds")
     return parser
 

@@ -88,3 +88,55 @@ def test_cli_rejects_unknown_model_and_missing_labels(files, tmp_path, capsys):
     assert "model_type" in capsys.readouterr().err
     assert main(common(files, tmp_path, "--data_dir", str(tmp_path / "none"), "--model_type", "MR")) == 2
     assert "no label file" in capsys.readouterr().err
+
+
+# PT's README reward-training command (csmile-1006/PreferenceTransformer, "Run Training Reward Model",
+# Preference Transformer), verbatim after its program name; the placeholders are filled in below.
+PT_README_LINE = ("CUDA_VISIBLE_DEVICES=0 python -m JaxPref.new_preference_reward_main --use_human_label True "
+                  "--comment {experiment_name} --transformer.embd_dim 256 --transformer.n_layer 1 "
+                  "--transformer.n_head 4 --env {D4RL env name} --logging.output_dir './logs/pref_reward' "
+                  "--batch_size 256 --num_query {number of query} --query_len 100 --n_epochs 10000 "
+                  "--skip_flag 0 --seed {seed} --model_type PrefTransformer")
+
+
+def test_pt_readme_command_trains_a_model(tmp_path, monkeypatch, capsys):
+    """PT's line runs as it is: the dataset is found in $D4RL_DATASET_DIR and the labels in PT's
+    default ./human_label, as PT finds them. Only --n_epochs 10000 becomes 1 (CPU test time)."""
+    import shlex
+    env, n_rows = "hopper-medium-replay-v2", 600
+    rng = np.random.default_rng(3)
+    obs = rng.normal(size=(n_rows, 11)).astype(np.float32)
+    act = rng.uniform(-1, 1, size=(n_rows, 3)).astype(np.float32)
+    timeouts = np.zeros(n_rows, bool)
+    timeouts[199::200] = True
+    d4rl_dir = tmp_path / "d4rl"
+    d4rl_dir.mkdir()
+    write_d4rl_hdf5(d4rl_dir / f"{env}.hdf5", {"observations": obs, "actions": act, "rewards": act.sum(1),
+                                                "terminals": np.zeros(n_rows, bool), "timeouts": timeouts})
+    n_query = 10
+    labels = PreferenceLabels.from_raw(rng.integers(0, 98, n_query), rng.integers(199, 297, n_query),
+                                       rng.integers(0, 2, n_query), query_len=100)
+    (tmp_path / "human_label").mkdir()
+    save_labels(tmp_path / "human_label" / f"{env}.npz", labels)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(d4rl_dir))
+
+    line = PT_README_LINE.replace("{experiment_name}", "readme").replace("{D4RL env name}", env) \
+        .replace("{number of query}", str(n_query)).replace("{seed}", "0")
+    argv = shlex.split(line)
+    assert argv[:4] == ["CUDA_VISIBLE_DEVICES=0", "python", "-m", "JaxPref.new_preference_reward_main"]
+    argv = argv[4:]
+    argv[argv.index("--n_epochs") + 1] = "1"
+    assert main(argv) == 0
+    run_dir = tmp_path / "logs" / "pref_reward" / env / "PT" / "readme" / "s0"   # PT's layout, comment included
+    summary = json.loads((run_dir / "metrics.json").read_text())
+    cfg = summary["model_config"]
+    assert (cfg["name"], cfg["embed_dim"], cfg["n_layer"], cfg["n_head"]) == ("PT", 256, 1, 4)
+    assert summary["query_len"] == 100 and summary["train_config"]["batch_size"] == 256
+    assert summary["epochs_done"] == 1 and summary["labels_used"] == "file"
+    assert summary["provenance"]["package_version"] and "jax" in summary["provenance"]["libraries"]
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["config"]["args"]["comment"] == "readme" and config["config"]["args"]["use_human_label"] is True
+    assert [int(r["epoch"]) for r in csv.DictReader(open(run_dir / "metrics.csv"))] == [1]
+    model = load_reward_model(str(run_dir))
+    assert model.name == "PT" and (model.obs_dim, model.act_dim) == (11, 3)

@@ -25,22 +25,22 @@ def build_parser() -> cli.Parser:
     p = cli.Parser("prefmmt-table1", description=__doc__)
     p.add_argument("--quick", action="store_true", help="small CPU preset (a few tasks, tiny models)")
     p.add_argument("--seeds", **cli.list_arg(int, "seed"), default=None,
-                   help="seeds, e.g. 0,1,2,3,4 (default: the preset's)")
+                   help="seeds, e.g. 0,1,2,3,4; None: the preset's")
     p.add_argument("--tasks", **cli.list_arg(str, "task"), default=None,
                    help=f"tasks, e.g. hopper-medium-replay,drawer-open (known: {', '.join(tcfg.TASKS)})")
     p.add_argument("--methods", **cli.list_arg(str, "method"), default=None,
                    help=f"methods (known: {', '.join(tcfg.METHODS)})")
-    p.add_argument("--results_dir", default=None, help="where table1.jsonl and the tables go (default results)")
-    p.add_argument("--data_source", choices=tcfg.SOURCES, default=None, help="default: auto")
+    p.add_argument("--results_dir", default=None, help="where table1.jsonl and the tables go; None: results")
+    p.add_argument("--data_source", choices=tcfg.SOURCES, default=None, help="where the data come from; None: auto")
     p.add_argument("--data_preset", default=None, help="preset of the generated datasets (tiny | full)")
     p.add_argument("--d4rl_dir", default=None,
-                   help="folder of D4RL HDF5 files or Minari datasets named by D4RL id (default $D4RL_DATASET_DIR)")
+                   help="folder of D4RL HDF5 files or Minari datasets named by D4RL id; None: $D4RL_DATASET_DIR")
     p.add_argument("--labels_dir", default=None,
                    help="folder of PT's human labels (<id>/) or Uni-RLHF's (<id>_human_labels/)")
     p.add_argument("--trust_pickle", action="store_true", help="allow reading PT's pickled label files")
     cli.add_cache_dir(p)
-    p.add_argument("--iql_updates", type=int, default=None, help="IQL updates per run (default: the preset's)")
-    p.add_argument("--reward_epochs", type=int, default=None, help="reward-model epochs (default: the preset's)")
+    p.add_argument("--iql_updates", type=int, default=None, help="IQL updates per run; None: the preset's")
+    p.add_argument("--reward_epochs", type=int, default=None, help="reward-model epochs; None: the preset's")
     p.add_argument("--seq_len", type=int, default=None, help="relabel window length (PT default 25)")
     p.add_argument("--iql_compute_dtype", choices=tcfg.IQL_DTYPES, default=None,
                    help="IQL's dense layers (bfloat16: faster on a GPU, other numbers)")
