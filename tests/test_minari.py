@@ -150,3 +150,22 @@ def test_round_trip_through_the_minari_package(tmp_path, monkeypatch):
     np.testing.assert_array_equal(theirs["next_observations"][:5], buffers[0].observations[1:])
     assert theirs["terminals"].tolist() == [False] * 4 + [True] + [False, False, True]
     np.testing.assert_allclose(theirs["rewards"][:5], buffers[0].rewards.astype(np.float32))
+
+
+def test_generated_datasets_export_with_their_reference_scores(tmp_path):
+    from prefmmt_jax.envs.reference_scores import write_our_references
+    from prefmmt_jax.generate.export import export_minari, minari_id
+    data, _ = hand_built(seed=5)
+    hdf5 = tmp_path / "hopper-medium-replay-v2.hdf5"
+    write_d4rl_hdf5(hdf5, data)
+    refs = write_our_references({"hopper": {"random": -12.5, "expert": 2500.0}}, tmp_path / "reference_scores.json")
+    entry = {"hdf5": str(hdf5), "env_id": "hopper-medium-replay-v2", "task": "hopper-medium-replay",
+             "domain": "locomotion", "references": str(refs)}
+    dataset_id = export_minari(entry, "tiny", tmp_path / "minari")
+    assert dataset_id == "prefmmt/tiny/hopper-medium-replay-v2"
+    back = load_minari(dataset_id, root=tmp_path / "minari")
+    assert (back["attrs"]["ref_min_score"], back["attrs"]["ref_max_score"]) == (-12.5, 2500.0)
+    np.testing.assert_array_equal(back["actions"], data["actions"])
+    mw = dict(entry, env_id="drawer-open", task="drawer-open", domain="metaworld", references=None)
+    assert export_minari(mw, "tiny", tmp_path / "minari") == minari_id("drawer-open", "tiny") == "prefmmt/tiny/drawer-open-v0"
+    assert "ref_min_score" not in load_minari("prefmmt/tiny/drawer-open-v0", root=tmp_path / "minari")["attrs"]

@@ -111,3 +111,39 @@ def test_iql_driver_reports_every_evaluation(tmp_path):
     assert rows[1]["step"] == 20 and rows[1]["score"] == 0.0 and rows[1]["score_run0"] == 20.0
     np.testing.assert_allclose(rows[2]["actor_loss_run1"], 6.0)
     assert [r["step"] for r in read_csv(tmp_path / "metrics.csv")] == ["10", "20", "30"]
+
+
+def test_table1_evaluations_reach_the_tracker(tmp_path, monkeypatch):
+    """Every evaluation of every run of a task becomes a metrics.csv row while the sweep goes on."""
+    from types import SimpleNamespace
+    from prefmmt_jax.table1 import cli, config as tcfg, stages
+
+    class FakeEvaluator:        # scores = updates done x (run index + 1), no rollouts
+        def __init__(self, cfg, data, policy_fn, n_episodes):
+            pass
+
+        def __call__(self, params, keys):
+            return ([float(params["done"] * (r + 1)) for r in range(len(keys))],
+                    [{"mean_return": 1.0, "mean_length": 2.0, "success_rate": None} for _ in keys])
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(stages, "RunEvaluator", FakeEvaluator)
+    cfg = tcfg.Table1Config(tasks=("hopper-medium-replay",), results_dir=str(tmp_path), iql_chunk=50)
+    every = cfg.eval_schedule("hopper-medium-replay").every
+    data = SimpleNamespace(spec=SimpleNamespace(name="hopper-medium-replay"))
+
+    def update(states, n):
+        done = states.actor.params["done"] + n
+        return SimpleNamespace(actor=SimpleNamespace(params={"done": done})), {}
+
+    start = SimpleNamespace(actor=SimpleNamespace(params={"done": 0}))
+    with RunTracker(tmp_path, {}, columns=cli.METRIC_COLUMNS) as tracker:
+        histories, _, _ = stages._train_and_evaluate(cfg, data, None, update, start, 2 * every, (0, 1), 2, "t",
+                                                     ("IQL", "PT"), tracker.log)
+    rows = read_csv(tmp_path / "metrics.csv")
+    assert [(r["method"], r["seed"], int(r["step"]), float(r["score"])) for r in rows] == [
+        ("IQL", "0", every, every), ("PT", "1", every, 2 * every),
+        ("IQL", "0", 2 * every, 2 * every), ("PT", "1", 2 * every, 4 * every)]
+    assert histories[1] == [(every, 2.0 * every), (2 * every, 4.0 * every)]

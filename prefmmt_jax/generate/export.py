@@ -21,13 +21,14 @@ def reference_scores(entry: Mapping) -> tuple[float | None, float | None, str]:
     for locomotion, 0 / 1 for AntMaze (the return is the success), none for MetaWorld (scored by
     success rate)."""
     task = entry["task"]
-    family = reference_family(task)
-    if family == "antmaze":
+    if entry.get("domain") == "metaworld":
+        return None, None, "none (MetaWorld is scored by success rate)"
+    if reference_family(task) == "antmaze":
         return 0.0, 1.0, "antmaze success (0 / 1)"
     if entry.get("references"):
         low, high = reference_returns(task, "ours", entry["references"])
         return low, high, f"random / expert returns measured in our MJX envs ({entry['references']})"
-    return None, None, "none (scored by success rate)"
+    return None, None, "none measured"
 
 
 def export_minari(entry: Mapping, preset: str, root: str | os.PathLike) -> str:
