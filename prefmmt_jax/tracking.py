@@ -70,8 +70,9 @@ def _plain(value: Any) -> Any:
 class RunTracker:
     """config.json at the start, metrics.csv rows as they come, optional TensorBoard / W&B.
 
-    ``columns`` fixes the CSV header (default: the keys of the first row, then ``wall_time``);
-    keys outside it are kept out of the CSV but still go to TensorBoard / W&B. ``step_key`` names
+    ``columns`` fixes the CSV header (default: the keys of the first row plus ``wall_time``, the
+    time each row was logged); an existing file keeps its header. Keys outside it stay out of the
+    CSV but still go to TensorBoard / W&B. ``step_key`` names
     the row's step. With ``restart_on="epoch"`` a row whose step is not past the last one in an
     existing ``metrics.csv`` (a resumed run) first drops the rows from that step on, so the file
     stays one series. ``enabled=False`` makes every call a no-op (the non-writing processes of a
@@ -87,7 +88,7 @@ class RunTracker:
         self.run_dir = os.fspath(run_dir)
         self.backend, self.step_key, self.restart_on = backend, step_key, restart_on
         self.enabled = enabled
-        self.columns = tuple(columns) + ("wall_time",) if columns is not None else None
+        self.columns = tuple(columns) if columns is not None else None
         self._tb = self._wandb = None
         self._last_step = None
         if not enabled:
@@ -108,7 +109,7 @@ class RunTracker:
                 raise PrefMMTInputError("--logger wandb needs the wandb package", field="logger",
                                         expected="pip install wandb, then wandb login (or WANDB_MODE=offline)") from exc
             self._wandb = wandb.init(project=project, name=name or os.path.basename(self.run_dir.rstrip("/")),
-                                     dir=self.run_dir, config=json_safe(config), reinit=True)
+                                     dir=self.run_dir, config=json_safe(config))
 
     # ----------------------------------------------------------------------------- files
     def _write_config(self, config: Mapping[str, Any], argv: list) -> None:
@@ -143,9 +144,9 @@ class RunTracker:
             kept = [r for r in rows if r.get(self.restart_on, "") != "" and float(r[self.restart_on]) < step]
             if len(kept) != len(rows):
                 self._rewrite(header, kept)
-        if exists and self.columns is None:
+        if exists:   # an existing file's header wins, so its rows stay aligned
             with open(self.metrics_path, "r", newline="", encoding="utf-8") as handle:
-                self.columns = tuple(next(csv.reader(handle), []))
+                self.columns = tuple(next(csv.reader(handle), [])) or self.columns
         if self.columns is None:
             self.columns = tuple(row) + (() if "wall_time" in row else ("wall_time",))
         with open(self.metrics_path, "a", newline="", encoding="utf-8") as handle:

@@ -46,7 +46,7 @@ def test_config_then_rows_as_they_come(tmp_path):
     tracker.log({"epoch": 5, "train_loss": np.float32(0.75), "eval_loss": 0.8, "other": 1})
     rows = read_csv(run_dir / "metrics.csv")          # on disk before the run ends
     assert [r["epoch"] for r in rows] == ["5"] and float(rows[0]["train_loss"]) == 0.75
-    assert set(rows[0]) == {"epoch", "train_loss", "eval_loss", "wall_time"}
+    assert set(rows[0]) == {"epoch", "train_loss", "eval_loss"}
     tracker.log({"epoch": 10, "train_loss": 0.5})
     assert [(r["epoch"], r["eval_loss"]) for r in read_csv(run_dir / "metrics.csv")] == [("5", "0.8"), ("10", "")]
     tracker.close()
@@ -61,6 +61,10 @@ def test_a_resumed_run_keeps_one_series(tmp_path):
     with RunTracker(tmp_path, {}, step_key="epoch", restart_on="epoch") as tracker:
         tracker.log({"epoch": 10, "loss": 0.3})     # resumed from 5: rows 10.. are redone
     assert [r["epoch"] for r in read_csv(tmp_path / "metrics.csv")] == ["5", "10"]
+    assert float(read_csv(tmp_path / "metrics.csv")[0]["wall_time"]) > 1.6e9   # the default columns
+    with RunTracker(tmp_path, {}, columns=("epoch", "loss", "new"), step_key="epoch") as tracker:
+        tracker.log({"epoch": 11, "loss": 0.2, "new": 1})    # the file's header wins: rows stay aligned
+    assert list(read_csv(tmp_path / "metrics.csv")[-1]) == ["epoch", "loss", "wall_time"]
 
 
 def test_tensorboard_scalars_are_on_disk_while_training(tmp_path):

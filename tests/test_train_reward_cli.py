@@ -127,7 +127,17 @@ def test_pt_readme_command_trains_a_model(tmp_path, monkeypatch, capsys):
     assert argv[:4] == ["CUDA_VISIBLE_DEVICES=0", "python", "-m", "JaxPref.new_preference_reward_main"]
     argv = argv[4:]
     argv[argv.index("--n_epochs") + 1] = "1"
+    import prefmmt_jax.train_reward as cli_module
+    seen_before_the_end = []
+    final_write = cli_module.write_metrics
+
+    def check_then_write(run_dir, history, summary):   # rows logged during training, before the final rewrite
+        seen_before_the_end.extend(csv.DictReader(open(os.path.join(run_dir, "metrics.csv"))))
+        final_write(run_dir, history, summary)
+
+    monkeypatch.setattr(cli_module, "write_metrics", check_then_write)
     assert main(argv) == 0
+    assert [int(r["epoch"]) for r in seen_before_the_end] == [1]
     run_dir = tmp_path / "logs" / "pref_reward" / env / "PT" / "readme" / "s0"   # PT's layout, comment included
     summary = json.loads((run_dir / "metrics.json").read_text())
     cfg = summary["model_config"]

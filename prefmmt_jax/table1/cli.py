@@ -18,7 +18,7 @@ import time
 from prefmmt_jax import cli_common as cli
 from prefmmt_jax.table1 import config as tcfg
 
-METRIC_COLUMNS = ("task", "method", "seed", "step", "score", "mean_return", "success_rate")
+METRIC_COLUMNS = ("task", "method", "seed", "step", "score", "mean_return", "success_rate", "wall_time")
 
 
 def build_parser() -> cli.Parser:
