@@ -67,3 +67,27 @@ def test_hostile_or_broken_files_are_refused(tmp_path):
     write_set(bad, "human_label", np.array([0, 2, 0, 1, 1, 1]), IDX1, IDX2)
     with pytest.raises(PrefMMTInputError, match="label 2 at position 1"):
         load_unirlhf_labels(bad, trust_pickle=True)
+
+
+def test_table1_reads_a_minari_dataset_with_unirlhf_labels(tmp_path):
+    """The runner's real-data source: a Minari dataset named by the D4RL id in --d4rl_dir and
+    Uni-RLHF's crowd-sourced labels in --labels_dir."""
+    from prefmmt_jax.data.minari import write_minari
+    from prefmmt_jax.table1 import config as tcfg, stages
+    rng = np.random.default_rng(0)
+    n = 400
+    states = rng.normal(size=(n + 1, 5)).astype(np.float32)
+    timeouts = np.zeros(n, bool)
+    timeouts[[199, 399]] = True
+    data = {"observations": states[:-1], "next_observations": states[1:], "timeouts": timeouts,
+            "actions": rng.uniform(-1, 1, size=(n, 2)).astype(np.float32), "rewards": rng.normal(size=n),
+            "terminals": np.zeros(n, bool)}
+    write_minari(tmp_path / "d4rl", ENV, data)
+    write_set(tmp_path / "labels" / f"{ENV}_human_labels", "human_label", np.array([0, 1, -1, 1, 0, 0]), IDX1, IDX2)
+    cfg = tcfg.Table1Config(tasks=("hopper-medium-replay",), data_source="pt_d4rl", d4rl_dir=str(tmp_path / "d4rl"),
+                            labels_dir=str(tmp_path / "labels"), trust_pickle=True, results_dir=str(tmp_path / "r"))
+    task = stages.load_task(cfg, tcfg.task_spec("hopper-medium-replay"))
+    assert task.info["hdf5"] == str(tmp_path / "d4rl" / ENV) and task.obs_dim == 5
+    assert task.dataset["observations"].shape[0] == n - 2          # D4RL's rule: two timeout rows dropped
+    assert task.labels.query_len == 20 and task.labels.metadata["source"] == "uni_rlhf"
+    np.testing.assert_array_equal(task.labels.indices_2, IDX2)
