@@ -65,8 +65,8 @@ class Parser(argparse.ArgumentParser):
                 alias = "--" + name[2:].replace("_", "-")
                 if alias not in spelled:
                     spelled.append(alias)
-        if kwargs.get("help") is None and kwargs.get("help") is not argparse.SUPPRESS:
-            kwargs["help"] = " "  # a help string makes argparse print the default
+        if kwargs.get("help") is None:
+            kwargs["help"] = " "  # argparse shows the default only after a help string
         return super().add_argument(*spelled, **kwargs)
 
     def error(self, message: str):
