@@ -48,7 +48,7 @@ def build_parser() -> cli.Parser:
     p.add_argument("--pt_weighted_sum", **cli.bool_arg(), default=None,
                    help="PT column with the preference-attention layer; None: true (PT's README: false)")
     p.add_argument("--cpl_gaussian", action="store_true",
-                   help="CPL scores segments with the Gaussian log-density (default: CPL's deterministic actor)")
+                   help="CPL scores segments with the Gaussian log-density, not CPL's deterministic actor")
     p.add_argument("--cpl_batch_size", type=int, default=None, help="CPL pairs per update; None: 96 (CPL's)")
     p.add_argument("--iql_compute_dtype", choices=tcfg.IQL_DTYPES, default=None,
                    help="IQL's dense layers (bfloat16: faster on a GPU, other numbers)")

@@ -392,6 +392,5 @@ def real_stages(on_eval=None) -> Stages:
     """The package's stages; ``on_eval(row)`` gets every evaluation of every IQL / CPL run."""
     return Stages(load_task=load_task, select_queries=select_queries, train_reward=train_reward,
                   checkpoint_ready=checkpoint_ready, relabel=relabel, oracle_rewards=oracle_rewards,
-                  train_iql=train_iql, train_cpl=train_cpl, reward_info=reward_info)
                   train_iql=functools.partial(train_iql, on_eval=on_eval),
-                  train_cpl=functools.partial(train_cpl, on_eval=on_eval))
+                  train_cpl=functools.partial(train_cpl, on_eval=on_eval), reward_info=reward_info)
