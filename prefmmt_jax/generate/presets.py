@@ -165,7 +165,7 @@ PRESETS: Dict[str, Preset] = {
 PRESETS["paper"] = dataclasses.replace(
     PRESETS["full"], name="paper",
     locomotion=dataclasses.replace(
-        PRESETS["full"].locomotion, rebuild=RebuildPreset(), reference_episodes=500,
+        PRESETS["full"].locomotion, rebuild=RebuildPreset(), reference_episodes=520,
         policy_quality_note="rebuilt from the committed actors of one full-preset SAC run (1M transitions): "
                             "expert = its best-evaluated checkpoint, medium = the earlier checkpoint closest "
                             "to 1/3 of that return; medium-replay = one block per checkpoint interval"))
