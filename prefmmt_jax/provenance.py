@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import datetime
 import functools
+import os
 import importlib.metadata
 import pathlib
 import platform
@@ -17,8 +18,11 @@ _LIBRARIES = ("jax", "jaxlib", "flax", "optax", "mujoco", "mujoco-mjx", "warp-la
 
 @functools.lru_cache(maxsize=1)
 def git_commit() -> str | None:
-    """The checkout's commit (with ``+dirty`` when tracked files differ), or None outside git."""
+    """The checkout's commit (with ``+dirty`` when tracked files differ); outside git, the value of
+    ``$PREFMMT_COMMIT`` (set it when running from a copy of a checkout without its ``.git``), else None."""
     root = pathlib.Path(__file__).resolve().parent.parent
+    if not (root / ".git").exists():
+        return os.environ.get("PREFMMT_COMMIT") or None
     try:
         out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
                              text=True, timeout=10)

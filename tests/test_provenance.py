@@ -12,3 +12,18 @@ def test_provenance_names_version_libraries_device_and_time():
     assert re.match(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\+00:00$", p["timestamp"])
     # inside this git checkout the commit is a 40-hex sha (maybe marked dirty)
     assert p["commit"] is None or re.match(r"[0-9a-f]{40}(\+dirty)?$", p["commit"])
+
+
+def test_a_copy_without_git_names_the_commit_it_was_given(tmp_path):
+    import shutil
+    import subprocess
+    import sys
+    pkg = tmp_path / "copy" / "prefmmt_jax"
+    shutil.copytree(__import__("prefmmt_jax").__path__[0], pkg)
+    code = "from prefmmt_jax.provenance import git_commit; print(git_commit())"
+    env = {"PATH": "/usr/bin:/bin", "PYTHONPATH": str(tmp_path / "copy"), "PREFMMT_COMMIT": "a" * 40}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, cwd=tmp_path)
+    assert out.stdout.strip() == "a" * 40
+    env.pop("PREFMMT_COMMIT")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, cwd=tmp_path)
+    assert out.stdout.strip() == "None"
