@@ -144,7 +144,7 @@ def test_table1_evaluations_reach_the_tracker(tmp_path, monkeypatch):
 
     start = SimpleNamespace(actor=SimpleNamespace(params={"done": 0}))
     with RunTracker(tmp_path, {}, columns=cli.METRIC_COLUMNS) as tracker:
-        histories, _, _ = stages._train_and_evaluate(cfg, data, None, update, start, 2 * every, (0, 1), 2, "t",
+        histories, _, _, _ = stages._train_and_evaluate(cfg, data, None, update, start, 2 * every, (0, 1), 2, "t",
                                                      ("IQL", "PT"), tracker.log)
     rows = read_csv(tmp_path / "metrics.csv")
     assert [(r["method"], r["seed"], int(r["step"]), float(r["score"])) for r in rows] == [

@@ -162,7 +162,7 @@ def _sampled_pairs(qdata, cfg: PrepareConfig, query_len: int, file: str):
 
 
 def _given_pairs(cfg: PrepareConfig, query_len: Optional[int]):
-    from prefmmt_jax.train_reward import load_label_source
+    from prefmmt_jax.data.sources import load_label_source
 
     labels = load_label_source(cfg.pairs, cfg.trust_pickle, query_len)
     if query_len is not None and labels.query_len != query_len:
