@@ -4,10 +4,21 @@ from __future__ import annotations
 import os
 import pathlib
 
+from prefmmt_jax.errors import PrefMMTInputError
+
+DATA_ENV = "PREFMMT_DATA"
+
 
 def data_cache_dir() -> pathlib.Path:
-    env = os.environ.get("PREFMMT_DATA")
-    return pathlib.Path(env) if env else pathlib.Path.home() / ".cache" / "prefmmt_jax"
+    """The cache root; ``$PREFMMT_DATA`` naming something that is not a folder is an error."""
+    env = os.environ.get(DATA_ENV)
+    if not env:
+        return pathlib.Path.home() / ".cache" / "prefmmt_jax"
+    path = pathlib.Path(env)
+    if path.exists() and not path.is_dir():
+        raise PrefMMTInputError(f"${DATA_ENV} names something that is not a folder", file=str(path),
+                                field=DATA_ENV, expected="a writable folder (or a path that can be created)")
+    return path
 
 
 def preset_root(cache_dir, preset: str) -> str:

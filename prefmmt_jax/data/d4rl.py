@@ -75,9 +75,12 @@ def load_d4rl_hdf5(path: str | os.PathLike, obs_dim: int | None = None,
             data = _collect_datasets(handle)
             attrs = {key: _attr_value(val) for key, val in handle.attrs.items()}
     except OSError as exc:  # h5py raises OSError for truncated / non-HDF5 / corrupt files
-        raise PrefMMTInputError(f"cannot read HDF5 ({exc}); the file is corrupt or truncated",
+        reason = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
+        raise PrefMMTInputError(f"cannot read HDF5 ({reason}); the file is corrupt or truncated (a "
+                                "data chunk that fails its checksum reads as 'filter returned failure')",
                                 file=path, expected="a complete D4RL HDF5 file") from exc
     data = check_d4rl_dict(data, file=path, obs_dim=obs_dim, act_dim=act_dim)
+    _check_attrs(attrs, path)
     data[ATTRS_KEY] = attrs
     return data
 
@@ -93,6 +96,14 @@ def check_d4rl_dict(data: Mapping[str, Any], *, file: str | None = None,
     for key in list(out):
         if not isinstance(out[key], str):
             out[key] = np.asarray(out[key])
+    for key in FLOAT_KEYS:  # numbers only: numpy would parse byte strings like b"1.5" as floats
+        if key in out and (isinstance(out[key], str) or out[key].dtype.kind not in "fiu"):
+            kind = "str" if isinstance(out[key], str) else str(out[key].dtype)
+            raise PrefMMTInputError(f"stored as {kind}", file=file, field=key,
+                                    expected="a numeric (float or int) array")
+    for key in BOOL_KEYS:  # astype(bool) would make 0.5, 1.5 or 2 "True": every such step an end
+        if key in out:
+            out[key] = _as_flags(out[key], key, file)
     observations = out["observations"]
     if observations.ndim != 2:
         raise PrefMMTInputError(f"observations have shape {observations.shape}", file=file,
@@ -140,6 +151,39 @@ def check_d4rl_dict(data: Mapping[str, Any], *, file: str | None = None,
     return out
 
 
+def _as_flags(value: Any, key: str, file: str | None) -> np.ndarray:
+    """`terminals` / `timeouts` as bool: stored as bool, or as numbers that are exactly 0 or 1."""
+    if isinstance(value, str) or value.dtype.kind not in "biuf":
+        kind = "str" if isinstance(value, str) else str(value.dtype)
+        raise PrefMMTInputError(f"stored as {kind}", file=file, field=key, expected="bool or 0/1 values")
+    if value.dtype.kind == "b":
+        return value
+    bad = np.flatnonzero(~np.isin(value, (0, 1)))
+    if bad.size:
+        first = int(bad[0])
+        raise PrefMMTInputError(f"{bad.size} values other than 0/1, first {value.reshape(-1)[first]!r} at "
+                                f"row {first}", file=file, field=key, expected="bool or 0/1 values")
+    return value.astype(bool)
+
+
+def check_max_episode_steps(value: Any, *, file: str | None = None,
+                            field: str = "max_episode_steps") -> int:
+    """The episode limit as a positive int; anything else (-5, 0, 1.5, "x", True) raises."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or int(value) < 1:
+        raise PrefMMTInputError(f"{value!r}", file=file, field=field, expected="a positive integer")
+    return int(value)
+
+
+# attributes this package reads from a file, and their checks
+_ATTR_CHECKS = {"max_episode_steps": check_max_episode_steps}
+
+
+def _check_attrs(attrs: Mapping[str, Any], file: str | None) -> None:
+    for key, check in _ATTR_CHECKS.items():
+        if key in attrs and attrs[key] not in (None, "null"):
+            check(attrs[key], file=file, field=f"attrs/{key}")
+
+
 # --------------------------------------------------------------------------- writing
 
 def _attr_for_hdf5(key: str, value: Any) -> Any:
@@ -162,7 +206,8 @@ def write_d4rl_hdf5(path: str | os.PathLike, data: Mapping[str, Any],
 
     D4RL's keys and dtypes: float32 `observations`, `actions`, `rewards`, `next_observations`,
     `infos/qpos`, `infos/qvel`, `infos/action_log_probs`, `infos/goal`; bool `terminals`,
-    `timeouts`. Other `infos/*` / `metadata/*` keys are written with their own dtype. `attrs`
+    `timeouts`. Other `infos/*` / `metadata/*` keys are written with their own dtype. Every numeric
+    array carries HDF5's fletcher32 checksum, which h5py verifies on each read. `attrs`
     (env, policy, how it was made, version, seed, ...) become root attributes; lists/dicts are
     stored as JSON strings. The data is validated (the same checks as `load_d4rl_hdf5`) first.
     """
@@ -182,7 +227,9 @@ def write_d4rl_hdf5(path: str | os.PathLike, data: Mapping[str, Any],
                 elif key.startswith("infos/") and np.issubdtype(np.asarray(value).dtype, np.floating):
                     value = np.asarray(value, dtype=np.float32)
                 is_array = isinstance(value, np.ndarray) and value.ndim > 0
-                handle.create_dataset(key, data=value,
+                # fletcher32: HDF5 checks every chunk on read, so a flipped byte is an error, not data
+                checksum = is_array and value.dtype.kind in "biufcS"
+                handle.create_dataset(key, data=value, fletcher32=checksum or None,
                                       compression=compression if is_array else None)
             for key, value in stored_attrs.items():
                 handle.attrs[key] = value
@@ -229,11 +276,12 @@ def qlearning_dataset(dataset: Mapping[str, Any], terminate_on_end: bool = False
     `qlearning_ant_dataset` extras: `goals` (infos/goal), `xys` (infos/qpos[:, :2]) and bool
     `dones_bef` (the *next* row is a final step). Same skip rule, so the same index space.
     """
+    max_episode_steps = check_max_episode_steps(max_episode_steps)
     n_rows = int(np.asarray(dataset["rewards"]).shape[0])
     n = max(n_rows - 1, 0)
-    terminals = np.asarray(dataset["terminals"]).reshape(n_rows).astype(bool)
+    terminals = _as_flags(np.asarray(dataset["terminals"]).reshape(n_rows), "terminals", None)
     if "timeouts" in dataset:
-        timeouts = np.asarray(dataset["timeouts"]).reshape(n_rows).astype(bool)
+        timeouts = _as_flags(np.asarray(dataset["timeouts"]).reshape(n_rows), "timeouts", None)
         final = timeouts[:n]
         next_final = timeouts[1:n + 1]
     else:

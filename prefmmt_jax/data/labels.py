@@ -13,13 +13,12 @@ import os
 import pickle
 import re
 import shutil
-import tempfile
 import zipfile
 from typing import Any, Mapping
 
 import numpy as np
 
-from prefmmt_jax.data.atomic import atomic_path, atomic_write_bytes, replace_dir
+from prefmmt_jax.data.atomic import atomic_path, atomic_write_bytes, replace_dir, temp_dir
 from prefmmt_jax.errors import PrefMMTInputError
 
 DEFAULT_QUERY_LEN = 100  # every D4RL task in PT; not encoded in PT's D4RL file names
@@ -48,7 +47,14 @@ class PreferenceLabels:
         file = (self.metadata or {}).get("path")
         idx1 = np.asarray(self.indices_1)
         idx2 = np.asarray(self.indices_2)
-        labels = np.asarray(self.labels, dtype=np.float32)
+        labels = np.asarray(self.labels)
+        if labels.size and labels.dtype.kind not in "iuf":  # not bool, str, bytes or objects
+            raise PrefMMTInputError(f"dtype {labels.dtype}", file=file, field="labels",
+                                    expected="numbers: probability rows [N, 2]")
+        labels = labels.astype(np.float32)
+        if not isinstance(self.query_len, (int, np.integer)) or isinstance(self.query_len, (bool, np.bool_)):
+            raise PrefMMTInputError(f"query_len {self.query_len!r}", file=file, field="query_len",
+                                    expected="an integer >= 1")
         for name, idx in (("indices_1", idx1), ("indices_2", idx2)):
             if idx.ndim != 1 or (idx.size and not np.issubdtype(idx.dtype, np.integer)):
                 raise PrefMMTInputError(f"shape {idx.shape}, dtype {idx.dtype}", file=file,
@@ -312,8 +318,7 @@ def write_pt_labels(folder: str | os.PathLike, labels: PreferenceLabels) -> dict
             raise PrefMMTInputError(f"holds other files {stray}; refusing to replace it", file=folder,
                                     expected="an absent folder or one with only PT label files")
     parent = os.path.dirname(os.path.abspath(folder))
-    os.makedirs(parent, exist_ok=True)
-    staging = tempfile.mkdtemp(dir=parent, prefix="." + os.path.basename(folder) + ".", suffix=".tmp")
+    staging = temp_dir(parent, prefix="." + os.path.basename(folder) + ".tmp-")
     try:
         for name, obj in files.items():
             atomic_write_bytes(os.path.join(staging, name), _pt_pickle_bytes(obj))
@@ -355,12 +360,45 @@ def save_labels(path: str | os.PathLike, labels: PreferenceLabels) -> None:
 
 
 def _check_header(header: Mapping[str, Any], path: str) -> None:
+    if not isinstance(header, dict):
+        raise PrefMMTInputError(f"holds a JSON {type(header).__name__}", file=path, field="format",
+                                expected="a JSON object written by save_labels")
     if header.get("format") != LABEL_FORMAT:
         raise PrefMMTInputError(f"format {header.get('format')!r}", file=path, field="format",
                                 expected=repr(LABEL_FORMAT))
-    if int(header.get("version", -1)) > LABEL_FORMAT_VERSION:
+    version = header.get("version")
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise PrefMMTInputError(f"version {version!r}", file=path, field="version",
+                                expected=f"an integer <= {LABEL_FORMAT_VERSION}")
+    if version > LABEL_FORMAT_VERSION:
         raise PrefMMTInputError(f"version {header.get('version')} is newer than this code",
                                 file=path, field="version", expected=f"<= {LABEL_FORMAT_VERSION}")
+
+
+def _json_ints(values: Any, path: str, field: str) -> np.ndarray:
+    """A JSON list of integers, exactly (numpy's int cast would turn 1.5 into 1 and true into 1)."""
+    if not isinstance(values, list):
+        raise PrefMMTInputError(f"holds {type(values).__name__}", file=path, field=field,
+                                expected="a list of integers")
+    for pos, value in enumerate(values):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise PrefMMTInputError(f"entry {pos} is {value!r}", file=path, field=field,
+                                    expected="integers (start indices)")
+    return np.asarray(values, dtype=np.int64).reshape(len(values))
+
+
+def _json_label_rows(values: Any, path: str) -> np.ndarray:
+    """A JSON list of [p1, p2] number pairs (booleans and strings are refused, not cast)."""
+    rows = values if isinstance(values, list) else None
+    for pos, row in enumerate(rows or []):
+        if not (isinstance(row, list) and len(row) == 2 and
+                all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in row)):
+            raise PrefMMTInputError(f"entry {pos} is {row!r}", file=path, field="labels",
+                                    expected="[p1, p2] number pairs")
+    if rows is None:
+        raise PrefMMTInputError(f"holds {type(values).__name__}", file=path, field="labels",
+                                expected="a list of [p1, p2] pairs")
+    return np.asarray(rows, dtype=np.float32).reshape(len(rows), 2)
 
 
 def load_labels(path: str | os.PathLike) -> PreferenceLabels:
@@ -381,9 +419,9 @@ def load_labels(path: str | os.PathLike) -> PreferenceLabels:
             with open(path, "r", encoding="utf-8") as handle:
                 payload = json.load(handle)
             header = payload
-            arrays = {"indices_1": np.asarray(payload["indices_1"], dtype=np.int64),
-                      "indices_2": np.asarray(payload["indices_2"], dtype=np.int64),
-                      "labels": np.asarray(payload["labels"], dtype=np.float32).reshape(-1, 2)}
+            arrays = {"indices_1": _json_ints(payload["indices_1"], path, "indices_1"),
+                      "indices_2": _json_ints(payload["indices_2"], path, "indices_2"),
+                      "labels": _json_label_rows(payload["labels"], path)}
         else:
             raise PrefMMTInputError("unknown extension", file=path, expected=".npz or .json")
     except PrefMMTInputError:
@@ -392,9 +430,18 @@ def load_labels(path: str | os.PathLike) -> PreferenceLabels:
         raise PrefMMTInputError(f"cannot read labels ({type(exc).__name__}: {exc})", file=path,
                                 expected="a file written by save_labels") from exc
     _check_header(header, path)
-    metadata = dict(header.get("metadata", {}), path=path)
-    return PreferenceLabels(arrays["indices_1"], arrays["indices_2"], arrays["labels"],
-                            int(header["query_len"]), metadata)
+    query_len = header.get("query_len")
+    if isinstance(query_len, np.ndarray) and query_len.ndim == 0:
+        query_len = query_len.item()
+    if isinstance(query_len, bool) or not isinstance(query_len, int) or query_len < 1:
+        raise PrefMMTInputError(f"query_len {query_len!r}", file=path, field="query_len",
+                                expected="an integer >= 1")
+    metadata = header.get("metadata", {})
+    if not isinstance(metadata, dict):
+        raise PrefMMTInputError(f"metadata is {type(metadata).__name__}", file=path, field="metadata",
+                                expected="a JSON object")
+    return PreferenceLabels(arrays["indices_1"], arrays["indices_2"], arrays["labels"], query_len,
+                            dict(metadata, path=path))
 
 
 # --------------------------------------------------------------------------- which labels to use

@@ -77,6 +77,16 @@ def _check_in_range(starts: np.ndarray, query_len: int, size: int, field: str,
                      "was the dataset built with the same skip rule?)")
 
 
+def _check_fits_an_episode(dones: np.ndarray, query_len: int, file: str | None) -> None:
+    """A segment longer than every episode always mixes episodes: an error, whatever `on_cross`."""
+    starts, stops = trajectory_bounds(dones)
+    longest = int((stops - starts).max(initial=0))
+    if longest < query_len:
+        raise PrefMMTInputError(f"query_len {query_len} is longer than every episode of the dataset "
+                                f"(longest: {longest} transitions), so every segment crosses an episode end",
+                                file=file, field="query_len", expected=f"<= {longest}")
+
+
 def _check_finite(segments: np.ndarray, field: str, file: str | None) -> None:
     bad = ~np.isfinite(segments)
     if bad.any():
@@ -127,6 +137,8 @@ def make_pair_batch(qdata: Mapping[str, np.ndarray], labels: PreferenceLabels | 
     idx1, idx2 = pairs.indices_1, pairs.indices_2
     _check_in_range(idx1, t, size, "indices_1", file)
     _check_in_range(idx2, t, size, "indices_2", file)
+    ends = dones_float(qdata) if dones is None else np.asarray(dones)
+    _check_fits_an_episode(ends, t, file)
 
     steps = np.arange(t, dtype=np.int64)
     window_1, window_2 = idx1[:, None] + steps, idx2[:, None] + steps
@@ -151,7 +163,6 @@ def make_pair_batch(qdata: Mapping[str, np.ndarray], labels: PreferenceLabels | 
                  script_labels=scripted_labels(rewards, idx1, idx2, t, tie=script_tie),
                  start_indices=idx1.copy(), start_indices_2=idx2.copy())
 
-    ends = dones_float(qdata) if dones is None else np.asarray(dones)
     found = crossing_report(ends, idx1, idx2, t)
     if report is not None:
         report.update(found)

@@ -43,6 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from prefmmt_jax.data.atomic import make_dirs
 from prefmmt_jax.data.d4rl import load_d4rl_hdf5, qlearning_dataset, write_d4rl_hdf5
 from prefmmt_jax.data.labels import PreferenceLabels, save_labels, write_pt_labels
 from prefmmt_jax.data.queries import sample_query_pairs
@@ -491,7 +492,7 @@ def ensure_antmaze_data(task: str, preset: Any = "tiny", cache_dir=None, seed: i
     task = f"antmaze-{maze}-{kind}"
     env_id = f"{task}-v2"
     root = preset_root(cache_dir, spec.name)
-    os.makedirs(root, exist_ok=True)
+    make_dirs(root, field="cache_dir ($PREFMMT_DATA)")
     manifest = Manifest(root)
     path = dataset_path(root, task)
     labels_root = os.path.join(root, "labels")

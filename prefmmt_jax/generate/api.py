@@ -22,6 +22,7 @@ import importlib.util
 import os
 from typing import Callable, Dict, Iterable, Optional, Tuple
 
+from prefmmt_jax.data.atomic import make_dirs
 from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.generate import locomotion, metaworld
 from prefmmt_jax.generate.manifest import Manifest
@@ -89,8 +90,7 @@ def build(preset: str, tasks: Iterable[str], cache_dir=None, progress: bool = Tr
     cache_dir = os.fspath(cache_dir if cache_dir is not None else data_cache_dir())
     spec = get_preset(preset)
     mw_preset = metaworld_preset or spec.metaworld
-    root = preset_root(cache_dir, preset)
-    os.makedirs(root, exist_ok=True)
+    root = make_dirs(preset_root(cache_dir, preset), field="cache_dir ($PREFMMT_DATA)")
     manifest = Manifest(root)
     parsed = [parse_task(t) for t in tasks]
     results: Dict[str, Dict] = {}

@@ -1,8 +1,11 @@
 """Result records of Table 1: one JSON object per finished (task, method, seed) run.
 
 The store is a JSONL file rewritten whole on every append (tmp file + fsync + ``os.replace``),
-so a killed sweep never leaves a half-written record.  Reading still tolerates a torn *last* line
-(a file appended to by other tools) and rejects damage anywhere else with the line number.
+so a killed sweep never leaves a half-written record.  The read-modify-rewrite holds an exclusive
+lock (``data.lock.file_lock``), so several sweeps sharing one results folder keep every record.
+Reading still tolerates a torn *last* line (a file appended to by other tools) and rejects damage
+anywhere else with the line number.  A record's score and history must be finite numbers: a
+diverged run is an error, never a cell of the table.
 """
 from __future__ import annotations
 
@@ -13,6 +16,7 @@ import warnings
 from dataclasses import asdict, dataclass, field
 
 from prefmmt_jax.data.atomic import atomic_write_bytes
+from prefmmt_jax.data.lock import file_lock
 from prefmmt_jax.errors import PrefMMTInputError
 
 RECORD_VERSION = 1
@@ -81,8 +85,23 @@ def _json_safe(x):
     return x
 
 
+def check_finite_scores(result: RunResult, what: str) -> None:
+    """A NaN / inf score or history entry is a diverged run: raise naming the run and the step."""
+    if not math.isfinite(float(result.score)):
+        raise PrefMMTInputError(f"{what}: the final score is {float(result.score)} (the run diverged or its "
+                                "evaluation failed); no record is written", field="score",
+                                expected="a finite score")
+    for step, value in result.history:
+        if not math.isfinite(float(value)):
+            raise PrefMMTInputError(f"{what}: the score at update {int(step)} is {float(value)} (the run "
+                                    "diverged); no record is written", field="history",
+                                    expected="finite scores at every evaluation")
+
+
 def make_record(task, method, seed, preset, source, result: RunResult, fingerprint=None,
                 wall_s=0.0) -> ResultRecord:
+    """The record of one finished run; a non-finite score or history entry raises instead."""
+    check_finite_scores(result, f"{task} / {method} / seed {int(seed)}")
     return ResultRecord(task=task, method=method, seed=int(seed), preset=preset, source=source,
                         score=float(result.score),
                         history=tuple((int(s), float(v)) for s, v in result.history),
@@ -116,7 +135,11 @@ class ResultStore:
                     continue
                 raise PrefMMTInputError(f"line {i} is not JSON ({err})", file=str(self.path),
                                         field=f"line {i}", expected="one JSON record per line") from err
-            records.append(ResultRecord.from_dict(d, file=str(self.path), line=i))
+            record = ResultRecord.from_dict(d, file=str(self.path), line=i)
+            if not math.isfinite(record.score):  # written before scores were checked: redo that run
+                warnings.warn(f"{self.path}: line {i} has score {record.score}; treating {record.key} as not done")
+                continue
+            records.append(record)
         return records
 
     def by_key(self) -> dict:
@@ -129,7 +152,8 @@ class ResultStore:
         return fingerprint is None or rec.fingerprint == _json_safe(dict(fingerprint))
 
     def add(self, record: ResultRecord) -> None:
-        """Add (or replace the record of the same key) and rewrite the file atomically."""
-        kept = [r for r in self.read() if r.key != record.key]
-        kept.append(record)
-        atomic_write_text(self.path, "".join(r.to_json() + "\n" for r in kept))
+        """Add (or replace the record of the same key) and rewrite the file atomically, under the lock."""
+        with file_lock(self.path):  # other sweeps may add to the same file at the same time
+            kept = [r for r in self.read() if r.key != record.key]
+            kept.append(record)
+            atomic_write_text(self.path, "".join(r.to_json() + "\n" for r in kept))

@@ -28,7 +28,6 @@ import math
 import os
 import re
 import shutil
-import tempfile
 from typing import Any
 
 import jax
@@ -36,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from prefmmt_jax.data.atomic import output_errors, temp_dir
 from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.training import model_api
 from prefmmt_jax.training.config import RewardHparams, RewardTrainConfig
@@ -68,22 +68,22 @@ def _json_safe(value):
 def _write_dir_atomically(path: str, leaves: list, meta: dict) -> str:
     path = os.path.abspath(os.fspath(path))
     parent = os.path.dirname(path)
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(dir=parent, prefix="." + os.path.basename(path) + ".tmp-")
+    tmp = temp_dir(parent, prefix="." + os.path.basename(path) + ".tmp-")
     try:
         arrays = {f"leaf_{i:05d}": np.asarray(jax.device_get(leaf)) for i, leaf in enumerate(leaves)}
-        ocp.PyTreeCheckpointer().save(os.path.join(tmp, ARRAYS_DIR), args=ocp.args.PyTreeSave(arrays))
-        with open(os.path.join(tmp, META_FILE), "w") as handle:
-            json.dump(_json_safe(meta), handle, indent=1, sort_keys=True)
-            handle.flush()
-            os.fsync(handle.fileno())
-        if os.path.exists(path):  # replace an older directory of the same name (e.g. "best")
-            trash = tempfile.mkdtemp(dir=parent, prefix="." + os.path.basename(path) + ".old-")
-            os.replace(path, os.path.join(trash, "x"))
-            os.replace(tmp, path)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
+        with output_errors(tmp):
+            ocp.PyTreeCheckpointer().save(os.path.join(tmp, ARRAYS_DIR), args=ocp.args.PyTreeSave(arrays))
+            with open(os.path.join(tmp, META_FILE), "w") as handle:
+                json.dump(_json_safe(meta), handle, indent=1, sort_keys=True)
+                handle.flush()
+                os.fsync(handle.fileno())
+            if os.path.exists(path):  # replace an older directory of the same name (e.g. "best")
+                trash = temp_dir(parent, prefix="." + os.path.basename(path) + ".old-")
+                os.replace(path, os.path.join(trash, "x"))
+                os.replace(tmp, path)
+                shutil.rmtree(trash, ignore_errors=True)
+            else:
+                os.replace(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
