@@ -136,7 +136,9 @@ def plot_curves(path: str, history: list[dict], title: str) -> None:
 def run(args) -> dict:
     from prefmmt_jax.data import load_d4rl_hdf5, make_pair_batch, qlearning_dataset, select_queries
     from prefmmt_jax.models import get_config
+    from prefmmt_jax.data.atomic import make_dirs
     from prefmmt_jax.training import checkpoint as ckpt
+    from prefmmt_jax.training import run_identity
     from prefmmt_jax.training.config import canonical_model_name, default_hparams, default_train_config
     from prefmmt_jax.training.reward_model import BEST_MODEL_DIR, CHECKPOINTS_DIR, FINAL_MODEL_DIR
     from prefmmt_jax.training.trainer import fit
@@ -162,8 +164,14 @@ def run(args) -> dict:
     overrides = {k: v for k, v in (("lr", args.lr), ("weight_decay", args.weight_decay)) if v is not None}
     hparams = default_hparams(model_type, **overrides)
 
-    run_dir = os.path.join(args.output_dir, args.env, model_type, f"s{args.seed}")
-    os.makedirs(run_dir, exist_ok=True)
+    run_dir = make_dirs(os.path.join(args.output_dir, args.env, model_type, f"s{args.seed}"), field="output_dir")
+    settings = {"model_type": model_type, "preset": args.preset, "seed": args.seed, "data_seed": args.data_seed,
+                "selection": args.selection, "heldout_fraction": args.heldout_fraction,
+                "num_query": args.num_query, "query_len": query_len, "max_episode_steps": max_steps}
+    identity = run_identity.reward_run_identity(settings=settings, model_config=model_cfg.to_dict(),
+                                                train_config=train_cfg.to_dict(), hparams=hparams.to_dict(),
+                                                qdata=qdata, labels=labels)
+    run_identity.check_or_record(run_dir, identity)  # a folder resumes only the run that made it
     obs_dim, act_dim = int(train_pairs["observations"].shape[-1]), int(train_pairs["actions"].shape[-1])
     print(f"[train_reward] {model_type} ({args.preset}) on {args.env}: {len(train_labels)} train / "
           f"{len(held_labels)} held-out pairs, T={query_len}, obs {obs_dim}, act {act_dim}, "
@@ -184,7 +192,8 @@ def run(args) -> dict:
                "hparams": hparams.to_dict(), "best_epoch": int(result.best_epoch),
                "best_selection_loss": result.best_loss, "epochs_done": int(result.state.epoch),
                "stopped_early": result.stopped_early, "seconds_this_call": seconds,
-               "selection_metric": "eval_loss" if held_pairs is not None else "train_loss"}
+               "selection_metric": "eval_loss" if held_pairs is not None else "train_loss",
+               "identity": identity}
     write_metrics(run_dir, result.history, summary)
     if result.history:
         plot_curves(os.path.join(run_dir, "learning_curves.png"), result.history, f"{model_type} {args.env}")

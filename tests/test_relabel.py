@@ -155,9 +155,9 @@ def test_pickle_refused_without_trust_flag(tmp_path):
         pickle.dump({"reward_model": FakePTWrapper(), "variant": {}, "epoch": 1}, f)
     with pytest.raises(PrefMMTInputError, match="trust_pickle"):
         rl.load_pt_reward_model(tmp_path)
-    model = rl.load_pt_reward_model(tmp_path, trust_pickle=True)  # dir -> model.pkl (no best_model.pkl)
-    q = make_qdata(seed=2)
-    np.testing.assert_allclose(rl.relabel(q, model, seq_len=3), pt_reference(q, causal_reward_fn, 3), rtol=1e-5)
+    # trusted or not, only what our export writes is unpickled (exports: tests/test_reliability.py)
+    with pytest.raises(PrefMMTInputError, match="FakePTWrapper"):
+        rl.load_pt_reward_model(tmp_path, trust_pickle=True)  # dir -> model.pkl (no best_model.pkl)
     with pytest.raises(PrefMMTInputError, match="not found"):
         rl.load_pt_reward_model(tmp_path / "missing.pkl", trust_pickle=True)
 

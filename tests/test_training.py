@@ -1,4 +1,5 @@
 """Reward training: BT loss, scores, PT's schedule, one compilation, resume == uninterrupted, learning."""
+import dataclasses
 import json
 import math
 import os
@@ -172,9 +173,11 @@ def test_train_epoch_compiles_once_and_counts_steps():
 def test_epoch_visits_every_pair_once_with_partial_batch():
     # lr = 0 leaves params fixed; MR has no dropout, so the epoch's mean train loss must equal the
     # held-out loss on the same pairs: every pair counted exactly once, padding slots weight 0.
+    # (default_hparams refuses lr 0, so the hparams are built directly for this probe.)
     cfg, pairs = _mr_setup(n=10, batch=4)
     pairs = trainer.prepare_pairs(pairs)
-    state = trainer.init_state_jit(MR_CFG, cfg, default_hparams("MR", lr=0.0), 3, 2, trainer.as_raw_key(1))
+    frozen = dataclasses.replace(default_hparams("MR"), lr=0.0)
+    state = trainer.init_state_jit(MR_CFG, cfg, frozen, 3, 2, trainer.as_raw_key(1))
     new_state, metrics = trainer.train_epoch(state, pairs)
     assert leaves_equal(new_state.params, state.params)
     held = trainer.evaluate(state, pairs)

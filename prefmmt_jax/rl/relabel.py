@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import functools
 import os
-import pickle
 from typing import Callable, Mapping, Optional, Sequence
 
 import jax
@@ -107,7 +106,8 @@ def load_pt_reward_model(path: str | os.PathLike, trust_pickle: bool = False):
     """PT's reward checkpoint: `path` is a `.pkl` file or a run directory (best_model.pkl, else
     model.pkl, as PT's `initialize_model`). Returns the pickled wrapper (`ckpt['reward_model']`).
 
-    Unpickling runs arbitrary code: refused unless `trust_pickle=True` (CLI `--trust_pickle`)."""
+    Unpickling runs arbitrary code: refused unless `trust_pickle=True` (CLI `--trust_pickle`), and
+    even then read by `compat.export.read_pt_pickle`, which admits only what our export writes."""
     path = os.fspath(path)
     if os.path.isdir(path):
         best, final = os.path.join(path, "best_model.pkl"), os.path.join(path, "model.pkl")
@@ -119,13 +119,8 @@ def load_pt_reward_model(path: str | os.PathLike, trust_pickle: bool = False):
     if not os.path.isfile(path):
         raise PrefMMTInputError("PT reward checkpoint not found", file=path, field="path",
                                 expected="a .pkl file or a run dir with best_model.pkl or model.pkl")
-    with open(path, "rb") as f:
-        ckpt = pickle.load(f)  # trusted by the caller (trust_pickle=True)
-    model = ckpt["reward_model"] if isinstance(ckpt, dict) and "reward_model" in ckpt else ckpt
-    if not hasattr(model, "get_reward"):
-        raise PrefMMTInputError("pickle holds no reward model", file=path, field="reward_model",
-                                expected="a dict {'reward_model': obj} or obj with get_reward(batch)")
-    return model
+    from prefmmt_jax.compat.export import read_pt_pickle
+    return read_pt_pickle(path)["reward_model"]  # trusted, and still restricted to our export's layout
 
 
 def as_reward_fn(model, mr: bool = False):

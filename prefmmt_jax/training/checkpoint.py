@@ -14,10 +14,14 @@ identical across orbax 0.12.4 - 0.12.8 and across CPU / GPU (no sharding metadat
 - `save_checkpoint(ckpt_dir, state, ...)` -> `<ckpt_dir>/epoch_<8 digits>` (keeps the newest `keep`);
 - `latest_checkpoint(ckpt_dir)` -> newest complete checkpoint or None;
 - `load_checkpoint(path)` -> `RestoredCheckpoint` (state, best params, history, ...);
+- `load_latest_checkpoint(ckpt_dir, expect=...)`: the newest checkpoint that reads; a corrupt or
+  truncated newest one is skipped with a `CheckpointFallbackWarning` naming it;
 - `save_reward_model(path, model_cfg, params, obs_dim, act_dim)` / `read_reward_model(path)`:
   params only, what `RewardModel` loads; `reward_model_layout_matches(path)`.
 Loading checks the stored leaf paths against the tree this version builds, so a checkpoint of an
 older model layout fails with the first differing leaf named (never a silent mis-assignment).
+An unreadable `meta.json` or arrays folder raises `CorruptCheckpointError` with a short message
+naming the path. Nothing with a NaN / inf floating array is ever written (`DivergenceError`).
 """
 from __future__ import annotations
 
@@ -28,6 +32,7 @@ import math
 import os
 import re
 import shutil
+import warnings
 from typing import Any
 
 import jax
@@ -37,6 +42,7 @@ import orbax.checkpoint as ocp
 
 from prefmmt_jax.data.atomic import output_errors, temp_dir
 from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.finite import require_finite_tree
 from prefmmt_jax.training import model_api
 from prefmmt_jax.training.config import RewardHparams, RewardTrainConfig
 
@@ -45,6 +51,20 @@ MODEL_FORMAT = "prefmmt_jax.reward_model/1"
 META_FILE = "meta.json"
 ARRAYS_DIR = "arrays"
 _EPOCH_DIR = re.compile(r"^epoch_(\d{8})$")
+
+
+class CorruptCheckpointError(PrefMMTInputError):
+    """A checkpoint folder whose meta.json or arrays cannot be read (truncated, damaged)."""
+
+
+class CheckpointFallbackWarning(UserWarning):
+    """The newest training checkpoint was unreadable; an older one is resumed from."""
+
+
+def _short(exc: BaseException, limit: int = 200) -> str:
+    """The first line of an error, cut to `limit` characters (orbax errors carry KB-long specs)."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return text if len(text) <= limit else text[:limit] + " ..."
 
 
 # ---------------------------------------------------------------------------------------------
@@ -65,7 +85,9 @@ def _json_safe(value):
     return value
 
 
-def _write_dir_atomically(path: str, leaves: list, meta: dict) -> str:
+def _write_dir_atomically(path: str, leaves: list, meta: dict, names: list[str] | None = None) -> str:
+    require_finite_tree(list(leaves), "checkpoint " + os.path.basename(os.fspath(path)), file=os.fspath(path),
+                        paths=names)
     path = os.path.abspath(os.fspath(path))
     parent = os.path.dirname(path)
     tmp = temp_dir(parent, prefix="." + os.path.basename(path) + ".tmp-")
@@ -95,8 +117,15 @@ def _read_meta(path: str, expected_format: str | tuple) -> dict:
     if not os.path.isfile(meta_path):
         raise PrefMMTInputError("not a prefmmt_jax checkpoint (no meta.json)", file=path, field=META_FILE,
                                 expected="a directory written by save_checkpoint / save_reward_model")
-    with open(meta_path) as handle:
-        meta = json.load(handle)
+    try:
+        with open(meta_path) as handle:
+            meta = json.load(handle)
+    except (OSError, ValueError) as exc:  # truncated / damaged JSON
+        raise CorruptCheckpointError(f"unreadable meta.json ({_short(exc)})", file=meta_path, field=META_FILE,
+                                     expected="the complete JSON written with the checkpoint") from exc
+    if not isinstance(meta, dict):
+        raise CorruptCheckpointError(f"meta.json holds a JSON {type(meta).__name__}", file=meta_path,
+                                     field=META_FILE, expected="a JSON object")
     formats = (expected_format,) if isinstance(expected_format, str) else expected_format
     if meta.get("format") not in formats:
         raise PrefMMTInputError(f"unknown checkpoint format {meta.get('format')!r}", file=meta_path,
@@ -110,12 +139,13 @@ def _read_leaves(path: str, count: int) -> list[np.ndarray]:
     restore_args = {name: ocp.RestoreArgs(restore_type=np.ndarray) for name in names}
     try:
         arrays = ocp.PyTreeCheckpointer().restore(arrays_path, args=ocp.args.PyTreeRestore(restore_args=restore_args))
-    except Exception as exc:  # orbax raises many types; name the file
-        raise PrefMMTInputError(f"could not read the arrays: {exc}", file=arrays_path, field=ARRAYS_DIR,
-                                expected=f"an orbax checkpoint with {count} leaves") from exc
+    except Exception as exc:  # orbax raises many types; name the folder, keep the message short
+        raise CorruptCheckpointError(f"could not read the arrays, the checkpoint is damaged or truncated "
+                                     f"({type(exc).__name__}: {_short(exc)})", file=arrays_path,
+                                     field=ARRAYS_DIR, expected=f"an orbax checkpoint with {count} leaves") from exc
     missing = [n for n in names if n not in arrays]
     if missing or len(arrays) != count:
-        raise PrefMMTInputError(f"{len(arrays)} arrays stored, {count} expected", file=arrays_path,
+        raise CorruptCheckpointError(f"{len(arrays)} arrays stored, {count} expected", file=arrays_path,
                                 field=missing[0] if missing else ARRAYS_DIR, expected=f"{count} leaves")
     return [arrays[n] for n in names]
 
@@ -196,7 +226,8 @@ def save_checkpoint(ckpt_dir: str, state, *, best_params=None, history=(), best_
         "history": list(history), "best_loss": float(best_loss), "best_epoch": int(best_epoch),
         "extra": dict(extra or {}),
     }
-    path = _write_dir_atomically(os.path.join(ckpt_dir, f"epoch_{epoch:08d}"), state_leaves + best_leaves, meta)
+    path = _write_dir_atomically(os.path.join(ckpt_dir, f"epoch_{epoch:08d}"), state_leaves + best_leaves, meta,
+                                 meta["state_paths"] + ["best" + p for p in meta["param_paths"]])
     for old in _epoch_dirs(ckpt_dir)[:-keep] if keep else []:
         shutil.rmtree(os.path.join(ckpt_dir, old), ignore_errors=True)
     return path
@@ -216,25 +247,60 @@ def latest_checkpoint(ckpt_dir: str | None) -> str | None:
     return os.path.join(ckpt_dir, names[-1]) if names else None
 
 
+def load_latest_checkpoint(ckpt_dir: str | None, *, expect: tuple | None = None) -> RestoredCheckpoint | None:
+    """The newest training checkpoint in `ckpt_dir` that reads, or None when there is none.
+
+    A corrupt or truncated newest checkpoint (a kill mid-write of a file system without atomic
+    renames, a damaged disk) is skipped with a `CheckpointFallbackWarning` naming it, and the previous
+    one is used. A checkpoint of another run (`expect`) is an error, never skipped. When every
+    checkpoint is damaged the newest one's error is raised."""
+    names = _epoch_dirs(ckpt_dir) if ckpt_dir else []
+    first_error = None
+    for name in reversed(names):
+        path = os.path.join(ckpt_dir, name)
+        try:
+            restored = load_checkpoint(path, expect=expect)
+        except CorruptCheckpointError as exc:
+            first_error = first_error or exc
+            older = [n for n in names if n < name]
+            warnings.warn(f"{path}: {exc}; " + (f"falling back to {os.path.join(ckpt_dir, older[-1])}" if older
+                                                 else "no older checkpoint is left"),
+                          CheckpointFallbackWarning, stacklevel=2)
+            continue
+        return restored
+    if first_error is not None:
+        raise CorruptCheckpointError(f"every checkpoint is unreadable (newest: {first_error}); delete the folder "
+                                     "to start this run again", file=ckpt_dir, field=ARRAYS_DIR,
+                                     expected="at least one complete checkpoint")
+    return None
+
+
 def load_checkpoint(path: str, *, expect: tuple | None = None) -> RestoredCheckpoint:
-    """Restore a training checkpoint. `expect=(model_cfg, train_cfg, obs_dim, act_dim)` checks that the
-    run being resumed is the same run (a different config would silently change the results)."""
+    """Restore a training checkpoint. `expect=(model_cfg, train_cfg, obs_dim, act_dim[, hparams])` checks
+    that the run being resumed is the same run (a different config would silently change the results)."""
     meta = _read_meta(path, TRAIN_FORMAT)
     meta_file = os.path.join(path, META_FILE)
-    model_cfg = model_api.model_config_from_dict(meta["model_config"])
-    train_cfg = RewardTrainConfig.from_dict(meta["train_config"])
-    hparams = RewardHparams.from_dict(meta["hparams"])
-    obs_dim, act_dim = int(meta["obs_dim"]), int(meta["act_dim"])
+    try:
+        model_cfg = model_api.model_config_from_dict(meta["model_config"])
+        train_cfg = RewardTrainConfig.from_dict(meta["train_config"])
+        hparams = RewardHparams.from_dict(meta["hparams"])
+        obs_dim, act_dim = int(meta["obs_dim"]), int(meta["act_dim"])
+        n_state, n_best = int(meta["n_state_leaves"]), int(meta["n_best_leaves"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CorruptCheckpointError(f"meta.json lacks or garbles {_short(exc)}", file=meta_file, field=META_FILE,
+                                     expected="the fields save_checkpoint writes") from exc
     if expect is not None:
-        exp_model, exp_train, exp_obs, exp_act = expect
-        for field, saved, wanted in (("model_config", meta["model_config"], model_api.model_config_to_dict(exp_model)),
-                                     ("train_config", meta["train_config"], exp_train.to_dict()),
-                                     ("obs_dim", obs_dim, exp_obs), ("act_dim", act_dim, exp_act)):
+        exp_model, exp_train, exp_obs, exp_act = expect[:4]
+        checks = [("model_config", meta["model_config"], model_api.model_config_to_dict(exp_model)),
+                  ("train_config", meta["train_config"], exp_train.to_dict()),
+                  ("obs_dim", obs_dim, exp_obs), ("act_dim", act_dim, exp_act)]
+        if len(expect) > 4:  # float32 values, as the state stores them
+            checks.append(("hparams", meta["hparams"], expect[4].as_arrays().to_dict()))
+        for field, saved, wanted in checks:
             if json.loads(json.dumps(_json_safe(saved))) != json.loads(json.dumps(_json_safe(wanted))):
                 raise PrefMMTInputError("the checkpoint to resume belongs to a different run", file=meta_file,
                                         field=field, expected=f"{wanted} (found {saved})")
     template = _state_template(model_cfg, train_cfg, hparams, obs_dim, act_dim)
-    n_state, n_best = int(meta["n_state_leaves"]), int(meta["n_best_leaves"])
     leaves = _read_leaves(path, n_state + n_best)
     paths = list(meta.get("state_paths", [])) + list(meta.get("param_paths", []))
     state = _fill_template(template, leaves[:n_state], meta_file, paths[:n_state])
@@ -257,7 +323,7 @@ def save_reward_model(path: str, model_cfg, params, obs_dim: int, act_dim: int, 
             "obs_dim": int(obs_dim), "act_dim": int(act_dim), "query_len": int(query_len),
             "n_param_leaves": len(jax.tree_util.tree_leaves(params)), "param_paths": _leaf_paths(params),
             "info": dict(info or {})}
-    return _write_dir_atomically(path, jax.tree_util.tree_leaves(params), meta)
+    return _write_dir_atomically(path, jax.tree_util.tree_leaves(params), meta, meta["param_paths"])
 
 
 def read_reward_model(path: str):
@@ -265,14 +331,21 @@ def read_reward_model(path: str):
     (whose *best* params are used)."""
     meta = _read_meta(path, (MODEL_FORMAT, TRAIN_FORMAT))
     meta_file = os.path.join(path, META_FILE)
-    model_cfg, obs_dim, act_dim, template = _stored_model(meta)
+    try:
+        model_cfg, obs_dim, act_dim, template = _stored_model(meta)
+        if meta["format"] == MODEL_FORMAT:
+            n_state, n_best = 0, int(meta["n_param_leaves"])
+        else:
+            n_state, n_best = int(meta["n_state_leaves"]), int(meta["n_best_leaves"])
+        param_paths = list(meta["param_paths"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CorruptCheckpointError(f"meta.json lacks or garbles {_short(exc)}", file=meta_file, field=META_FILE,
+                                     expected="the fields save_reward_model writes") from exc
     if meta["format"] == MODEL_FORMAT:
-        n = int(meta["n_param_leaves"])
-        params = _fill_template(template, _read_leaves(path, n), meta_file, meta["param_paths"])
+        params = _fill_template(template, _read_leaves(path, n_best), meta_file, param_paths)
     else:
-        n_state, n_best = int(meta["n_state_leaves"]), int(meta["n_best_leaves"])
         leaves = _read_leaves(path, n_state + n_best)[n_state:]
-        params = _fill_template(template, leaves, meta_file, meta["param_paths"])
+        params = _fill_template(template, leaves, meta_file, param_paths)
     return model_cfg, params, obs_dim, act_dim, meta
 
 

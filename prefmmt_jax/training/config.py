@@ -19,6 +19,7 @@ import flax.struct
 import jax.numpy as jnp
 
 from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.finite import check_hparam
 
 MODEL_NAMES = ("MR", "PrefLSTM", "PT", "PrefMMT", "PrefIntra", "PrefInter")
 # PT's CLI names for the same models.
@@ -65,6 +66,10 @@ class RewardTrainConfig:
         if self.ckpt_every < 0:
             raise PrefMMTInputError(f"ckpt_every must be >= 0, got {self.ckpt_every}", field="ckpt_every",
                                     expected="an int >= 0")
+        check_hparam("min_delta", self.min_delta, allow_equal=True)
+        if not isinstance(self.patience, int) or self.patience < 1:
+            raise PrefMMTInputError(f"patience must be a positive int, got {self.patience!r}", field="patience",
+                                    expected="an int >= 1")
         for name, allowed in (("optimizer", OPTIMIZERS), ("schedule", SCHEDULES),
                               ("dropout_prng", DROPOUT_PRNGS)):
             if getattr(self, name) not in allowed:
@@ -135,6 +140,16 @@ class RewardHparams:
         return cls(**{k: data[k] for k in ("lr", "weight_decay", "warmup_fraction", "peak_factor") if k in data})
 
 
+def check_reward_hparams(hparams: RewardHparams) -> RewardHparams:
+    """Reject a NaN / inf / non-positive learning rate and out-of-range schedule settings (each entry
+    of a sweep array too) before anything is trained; traced values pass through."""
+    check_hparam("lr", hparams.lr)
+    check_hparam("weight_decay", hparams.weight_decay, allow_equal=True)
+    check_hparam("warmup_fraction", hparams.warmup_fraction, allow_equal=True, maximum=1.0)
+    check_hparam("peak_factor", hparams.peak_factor)
+    return hparams
+
+
 _DEFAULTS = {
     # name: (optimizer, schedule, lr, weight_decay)
     "PT": ("adamw", "warmup_cosine", 1e-4, 1e-4),
@@ -151,7 +166,7 @@ def default_hparams(model_name: str, **overrides) -> RewardHparams:
     values = {"lr": lr, "weight_decay": wd, "warmup_fraction": 0.1,
               "peak_factor": 10.0 if schedule == "warmup_cosine" else 1.0}
     values.update(overrides)
-    return RewardHparams(**values)
+    return check_reward_hparams(RewardHparams(**values))
 
 
 def default_train_config(model_name: str, **overrides) -> RewardTrainConfig:

@@ -15,6 +15,9 @@
   optional resume checkpoints.
 - `fit_many_seeds(...)`: the same with `init_state`, `train_epochs` and `evaluate` vmapped over seeds
   (and over stacked hparams).
+- Divergence: NaN / inf / non-positive hyper-parameters are refused before training; a loss or a
+  parameter that stops being finite ends `fit` / `fit_many_seeds` with a `DivergenceError` at the
+  evaluation or checkpoint boundary where it is seen, before anything of it is saved.
 """
 from __future__ import annotations
 
@@ -28,8 +31,9 @@ import numpy as np
 import optax
 
 from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.finite import DivergenceError, is_finite_number, nonfinite_leaves
 from prefmmt_jax.training import model_api
-from prefmmt_jax.training.config import RewardHparams, RewardTrainConfig
+from prefmmt_jax.training.config import RewardHparams, RewardTrainConfig, check_reward_hparams
 from prefmmt_jax.training.losses import bt_accuracy, bt_pair_losses, segment_score
 # the state lives in its own module (checkpoint.py imports it too); its names stay reachable here
 from prefmmt_jax.training.state import (RewardTrainState, as_raw_key, init_state, learning_rate,
@@ -232,6 +236,35 @@ evaluate_many = jax.jit(jax.vmap(_evaluate, in_axes=(0, None)))
 evaluate_params_many = jax.jit(jax.vmap(_evaluate_params, in_axes=(0, 0, None)))
 
 
+def _runs_finite(params) -> jax.Array:
+    """bool [R]: every parameter of run r is finite (leading run axis on every leaf)."""
+    leaves = jax.tree_util.tree_leaves(params)
+    return jnp.stack([jnp.isfinite(x).reshape(x.shape[0], -1).all(axis=1) for x in leaves]).all(axis=0)
+
+
+_params_finite = jax.jit(lambda params: _runs_finite(jax.tree_util.tree_map(lambda x: x[None], params))[0])
+_runs_finite_jit = jax.jit(_runs_finite)
+
+
+def _diverged(what: str, first: int, last: int, detail: str) -> DivergenceError:
+    return DivergenceError(
+        f"{what} diverged between epochs {first} and {last} ({detail}); nothing of these epochs is saved. "
+        "Lower the learning rate, or check the data for extreme values", field="lr",
+        expected="a finite loss and finite parameters")
+
+
+def _check_not_diverged(state: RewardTrainState, metrics: dict, held: dict | None, first: int, last: int) -> None:
+    losses = {"train loss": metrics["loss"]}
+    if held is not None:
+        losses["held-out loss"] = held["loss"]
+    bad = {k: float(v) for k, v in losses.items() if not is_finite_number(v)}
+    if bad or not bool(_params_finite(state.params)):
+        leaves = nonfinite_leaves(state.params)
+        detail = ", ".join([f"{k} {v}" for k, v in bad.items()] +
+                           ([f"{len(leaves)} parameter arrays hold NaN/inf, first {leaves[0]}"] if leaves else []))
+        raise _diverged(model_api.model_name(state.model_cfg) + " reward training", first, last, detail)
+
+
 _learning_rate_jit = jax.jit(learning_rate)
 _learning_rate_many = jax.jit(jax.vmap(learning_rate))
 
@@ -241,7 +274,7 @@ def init_many(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHparams, o
     """A stacked state: one run per seed. `hparams` scalars are shared; arrays of length len(seeds)
     give each run its own (the sweep axis)."""
     keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
-    hp = hparams.as_arrays()
+    hp = check_reward_hparams(hparams).as_arrays()
     hp = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (len(seeds),)), hp)
 
     def one(key, hparams_one):
@@ -290,6 +323,7 @@ def fit(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHparams, train_p
     """
     from prefmmt_jax.training import checkpoint as ckpt
 
+    check_reward_hparams(hparams)
     train_pairs = prepare_pairs(train_pairs, source="train pairs")
     eval_pairs = prepare_pairs(eval_pairs, source="held-out pairs") if eval_pairs is not None else None
     obs_dim = int(train_pairs["observations"].shape[-1])
@@ -300,9 +334,9 @@ def fit(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHparams, train_p
 
     history: list[dict] = []
     best_params, best_loss, best_epoch, bad_evals = None, math.inf, 0, 0
-    resumed = ckpt.latest_checkpoint(ckpt_dir) if ckpt_dir else None
-    if resumed is not None:
-        restored = ckpt.load_checkpoint(resumed, expect=(model_cfg, train_cfg, obs_dim, act_dim))
+    restored = ckpt.load_latest_checkpoint(ckpt_dir, expect=(model_cfg, train_cfg, obs_dim, act_dim, hparams)) \
+        if ckpt_dir else None
+    if restored is not None:
         state, best_params = restored.state, restored.best_params
         history, best_loss, best_epoch = restored.history, restored.best_loss, restored.best_epoch
         bad_evals = restored.extra.get("bad_evals", 0)
@@ -321,10 +355,12 @@ def fit(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHparams, train_p
             if event > last_stop:
                 break
             state, train_metrics = train_epochs(state, train_pairs, jnp.int32(event - done))
+            is_eval = event % train_cfg.eval_every == 0 or event == train_cfg.n_epochs
+            held = evaluate(state, eval_pairs) if is_eval and eval_pairs is not None else None
+            _check_not_diverged(state, train_metrics, held, done, event)
             bar.update(event - done)
             done = event
-            if event % train_cfg.eval_every == 0 or event == train_cfg.n_epochs:
-                held = evaluate(state, eval_pairs) if eval_pairs is not None else None
+            if is_eval:
                 selection = float(held["loss"]) if held is not None else float(train_metrics["loss"])
                 row = {"epoch": event, "step": int(state.step), "lr": float(_learning_rate_jit(state)),
                        "train_loss": float(train_metrics["loss"]), "train_acc": float(train_metrics["accuracy"])}
@@ -371,6 +407,7 @@ def fit_many_seeds(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHpara
     pairs are replicated, and the padding is dropped from the result."""
     from prefmmt_jax import parallel as par
 
+    check_reward_hparams(hparams)
     train_pairs = prepare_pairs(train_pairs, source="train pairs")
     eval_pairs = prepare_pairs(eval_pairs, source="held-out pairs") if eval_pairs is not None else None
     obs_dim = int(train_pairs["observations"].shape[-1])
@@ -392,9 +429,16 @@ def fit_many_seeds(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHpara
         for event in _event_epochs(train_cfg, 0):
             state, train_metrics = train_epochs_many(state, train_pairs, jnp.int32(event - done))
             bar.update(event - done)
-            done = event
+            first, done = done, event
             held = evaluate_many(state, eval_pairs) if eval_pairs is not None else None
             train_metrics, held = jax.device_get((train_metrics, held))
+            finite = np.asarray(jax.device_get(_runs_finite_jit(state.params)))[:n_runs]
+            for part in [train_metrics] + ([held] if held is not None else []):
+                finite = finite & np.isfinite(np.asarray(part["loss"]))[:n_runs]
+            if not finite.all():
+                bad = [int(seeds[r]) for r in np.flatnonzero(~finite)]
+                raise _diverged(f"{model_api.model_name(model_cfg)} reward training of seeds {bad}", first, event,
+                                "non-finite loss or parameters")
             selection = np.asarray(held["loss"] if held is not None else train_metrics["loss"])
             improved = selection < best_loss
             best_loss = np.where(improved, selection, best_loss)
