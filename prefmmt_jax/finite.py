@@ -72,3 +72,35 @@ def is_finite_number(value: Any) -> bool:
         return math.isfinite(float(value))
     except (TypeError, ValueError):
         return False
+
+
+def check_finite_metrics(metrics: Any, what: str, step: int, n_runs: int | None = None) -> None:
+    """Raise DivergenceError when a training metric (a loss, a mean Q) is NaN / inf after `step`
+    updates. `metrics`: dict of scalars, or of [R] arrays with one entry per run (the first `n_runs`
+    are real; the rest pad a device mesh)."""
+    import jax
+
+    bad_keys, bad_runs = [], set()
+    for key, value in sorted(dict(jax.device_get(metrics or {})).items()):
+        arr = np.asarray(value, dtype=np.float64).reshape(-1)
+        if n_runs is not None:
+            arr = arr[:n_runs]
+        broken = ~np.isfinite(arr)
+        if broken.any():
+            bad_keys.append(key)
+            if arr.size > 1:
+                bad_runs.update(int(r) for r in np.flatnonzero(broken))
+    if bad_keys:
+        runs = f" in runs {sorted(bad_runs)}" if bad_runs else ""
+        raise DivergenceError(f"{what} diverged by update {step}: {', '.join(bad_keys)} became NaN/inf{runs}; "
+                              "no result of it is recorded", field=bad_keys[0], expected="finite losses")
+
+
+def check_finite_scores(scores: Any, what: str, step: int) -> None:
+    """Raise DivergenceError when an evaluation score (one, or one per run) is NaN / inf."""
+    arr = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if not np.all(np.isfinite(arr)):
+        runs = np.flatnonzero(~np.isfinite(arr)).tolist()
+        raise DivergenceError(f"{what}: the evaluation at update {step} scored {arr[runs[0]]}"
+                              + (f" in runs {runs}" if arr.size > 1 else "") + "; no result of it is recorded",
+                              field="score", expected="finite scores")

@@ -5,18 +5,34 @@ when the manifest lists it with the same recipe hash AND all its output files ex
 skips it. The manifest entry is written after the outputs, so a build killed mid-piece redoes
 that piece (its half-made outputs never exist under their final names: all writes are
 tmp + ``os.replace``).
+
+Each entry also stores the sha256 of every output file, and ``is_done`` verifies them: a file
+changed or damaged after its build (a flipped byte, a truncated copy) is an error naming the file,
+never data a run silently trains on. Entries written before checksums existed have none to check.
+The manifest's read-merge-write holds ``data.lock.file_lock``, so concurrent builders on one cache
+keep each other's entries.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import time
 from typing import Any, Callable, Dict, Iterable, List, Optional
 
 from prefmmt_jax.data.atomic import atomic_write_bytes
+from prefmmt_jax.data.lock import file_lock
 from prefmmt_jax.errors import PrefMMTInputError
 
 MANIFEST_NAME = "manifest.json"
+
+
+def file_sha256(path: str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 class Manifest:
@@ -42,7 +58,20 @@ class Manifest:
         entry = self.pieces.get(name)
         if not entry or entry.get("hash") != recipe_hash:
             return False
-        return all(os.path.exists(self._abs(p)) for p in entry.get("outputs", []))
+        if not all(os.path.exists(self._abs(p)) for p in entry.get("outputs", [])):
+            return False
+        self.verify(name)
+        return True
+
+    def verify(self, name: str) -> None:
+        """Check the outputs of piece `name` against the sha256 recorded when it was built."""
+        for rel, want in sorted(self.pieces.get(name, {}).get("sha256", {}).items()):
+            path = self._abs(rel)
+            if os.path.isfile(path) and file_sha256(path) != want:
+                raise PrefMMTInputError(
+                    f"the file changed since piece {name!r} built it (sha256 differs from the build "
+                    "manifest): damaged or edited. Delete it and rerun to rebuild it", file=path,
+                    field="sha256", expected=f"sha256 {want[:16]}... as recorded in {self.path}")
 
     def record(self, name: str, recipe_hash: str, outputs: Iterable[str], info: Optional[Dict] = None):
         rel = [os.path.relpath(os.fspath(p), self.root) if os.path.isabs(os.fspath(p)) else os.fspath(p)
@@ -51,7 +80,8 @@ class Manifest:
         if missing:
             raise PrefMMTInputError(f"piece {name!r} did not write {missing}", file=self.root,
                                     field=name, expected="every declared output to exist")
-        self.pieces[name] = {"hash": recipe_hash, "outputs": rel, "finished": time.time(),
+        sums = {p: file_sha256(self._abs(p)) for p in rel if os.path.isfile(self._abs(p))}
+        self.pieces[name] = {"hash": recipe_hash, "outputs": rel, "sha256": sums, "finished": time.time(),
                              "info": info or {}}
         self.save(only=[name])
 
@@ -64,12 +94,13 @@ class Manifest:
     def save(self, only: Optional[List[str]] = None):
         """Write the manifest. With ``only``, merge just those entries into what is on disk, so
         two Manifest objects on one root (e.g. the AntMaze builder's) never drop each other's."""
-        if only is not None:
-            merged = self._read_disk()
-            merged.update({k: self.pieces[k] for k in only})
-            self.pieces = {**merged, **{k: v for k, v in self.pieces.items() if k not in merged}}
-        payload = {"format": "prefmmt_build_manifest", "version": 1, "pieces": self.pieces}
-        atomic_write_bytes(self.path, (json.dumps(payload, indent=1, sort_keys=True) + "\n").encode())
+        with file_lock(self.path):
+            if only is not None:
+                merged = self._read_disk()
+                merged.update({k: self.pieces[k] for k in only})
+                self.pieces = {**merged, **{k: v for k, v in self.pieces.items() if k not in merged}}
+            payload = {"format": "prefmmt_build_manifest", "version": 1, "pieces": self.pieces}
+            atomic_write_bytes(self.path, (json.dumps(payload, indent=1, sort_keys=True) + "\n").encode())
 
     def info(self, name: str) -> Dict[str, Any]:
         return dict(self.pieces.get(name, {}).get("info", {}))

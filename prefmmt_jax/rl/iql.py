@@ -26,6 +26,7 @@ import numpy as np
 import optax
 
 from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.finite import check_finite_metrics, check_finite_scores
 from prefmmt_jax.rl.networks import (DoubleCritic, NormalTanhPolicy, ValueCritic, check_network_settings, network_dtype,
                                      polyak)
 from prefmmt_jax.rl.replay import dataset_size, sample_batch
@@ -414,7 +415,8 @@ def policy_fn(state: IQLState) -> Callable[[jax.Array], jax.Array]:
 def drive_chunks(update: Callable, state, n_steps: int, eval_every: Optional[int],
                  eval_fn: Optional[Callable], chunk_size: int, progress: bool, desc: str):
     """Alternate fused chunks and evaluations; evaluations at eval_every, 2*eval_every, ...
-    (IQL's `i % eval_interval == 0` for i >= 1). Returns (state, history [(step, score)], metrics)."""
+    (IQL's `i % eval_interval == 0` for i >= 1). Returns (state, history [(step, score)], metrics).
+    A NaN / inf metric or score raises `DivergenceError` (IQL and CPL alike)."""
     from tqdm.auto import tqdm
 
     boundaries = set(range(chunk_size, n_steps + 1, chunk_size)) | {n_steps}
@@ -426,8 +428,10 @@ def drive_chunks(update: Callable, state, n_steps: int, eval_every: Optional[int
             state, metrics = update(state, stop - done)
             bar.update(stop - done)
             done = stop
+            check_finite_metrics(metrics, desc, done)  # a diverged run stops here, unrecorded
             if eval_fn is not None and eval_every and done % eval_every == 0:
                 score = eval_fn(state)
+                check_finite_scores(score, desc, done)
                 history.append((done, score))
                 bar.set_postfix(score=np.round(np.asarray(score), 2).tolist())
     return state, history, metrics

@@ -39,6 +39,7 @@ from prefmmt_jax.data.atomic import atomic_path, atomic_write_bytes
 from prefmmt_jax.envs.base import Env, EnvState
 from prefmmt_jax.envs.wrappers import AutoReset, EpisodeLimit, VmapWrapper
 from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.finite import check_finite_metrics, check_finite_scores
 from prefmmt_jax.rl.networks import DoubleCritic, TanhGaussianPolicy, polyak
 
 # Policy modes of `make_rollout_fn` (traced, so one compiled rollout serves all three).
@@ -633,9 +634,12 @@ def train_sac(env: Env, config: SACConfig, hparams: SACHparams, key: jax.Array, 
     for i in bar:
         state, metrics = chunk(state, hparams)
         metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+        # never checkpoint a diverged agent (episode_return is NaN by design when no episode ended)
+        check_finite_metrics({k: v for k, v in metrics.items() if k != "episode_return"}, desc, int(state.updates))
         history.append(metrics)
         if (i + 1) % checkpoint_every == 0 or i + 1 == n_chunks:
             returns = np.asarray(evaluate(state.actor_params), dtype=np.float64)
+            check_finite_scores(returns.mean(), desc, int(state.updates))
             path = None
             rec = CheckpointRecord(index=len(records), env_steps=int(state.env_steps),
                                    transitions=int(state.env_steps) * config.n_envs,

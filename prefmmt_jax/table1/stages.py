@@ -17,6 +17,7 @@ import numpy as np
 
 from prefmmt_jax import parallel as par
 from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.finite import check_finite_metrics
 from prefmmt_jax.table1.config import Table1Config, TaskSpec
 from prefmmt_jax.table1.records import RunResult
 from prefmmt_jax.table1.runner import Stages, TaskData
@@ -291,6 +292,7 @@ def _train_and_evaluate(cfg: Table1Config, data: TaskData, actor, update, states
             states, metrics = update(states, stop - done)
             bar.update(stop - done)
             done = stop
+            check_finite_metrics(metrics, desc, stop, n_runs=n_real)  # a NaN policy can still "score" 0 %
             if stop in points:
                 keys = jax.vmap(lambda k: jax.random.fold_in(k, stop))(eval_keys)
                 scores, ext = evaluator(states.actor.params, keys)   # padded + sharded params
