@@ -34,7 +34,8 @@ _EXPORT_GLOBALS = {("prefmmt_jax.compat.pt_wrapper", "PTRewardWrapper"): PTRewar
 
 def _payload(wrapper: PTRewardWrapper, variant: dict | None, epoch: int) -> bytes:
     # the variant goes through JSON, so it holds builtins only and the pickle no other global
-    plain_variant = json.loads(json.dumps(dict(variant or {}), sort_keys=True, default=str))
+    plain_variant = json.loads(json.dumps(dict(variant or {}), sort_keys=True,
+                                          default=lambda v: v.item() if hasattr(v, "item") else str(v)))
     return pickle.dumps({"reward_model": wrapper, "variant": plain_variant, "epoch": int(epoch)},
                         protocol=4)
 
