@@ -279,6 +279,21 @@ def test_iql_and_cpl_driver_stops_on_nan_loss_or_score():
     assert history == [(5, 2.0), (10, 2.0)]
 
 
+def test_iql_and_cpl_refuse_bad_hparams():
+    from prefmmt_jax.rl import cpl, iql
+
+    key = jax.random.PRNGKey(0)
+    for hparams, field in ((iql.IQLHparams(actor_lr=float("nan")), "actor_lr"),
+                           (iql.IQLHparams(expectile=1.5), "expectile"),
+                           (iql.stack_hparams([iql.IQLHparams(), iql.IQLHparams(critic_lr=-1.0)]), "critic_lr")):
+        with pytest.raises(PrefMMTInputError) as err:
+            iql.init_runs(jax.random.split(key, 2), hparams, iql.IQLConfig(hidden_dims=(4,)), 3, 2)
+        assert err.value.field == field
+    with pytest.raises(PrefMMTInputError) as err:
+        cpl.init_state(cpl.CPLConfig(hidden_dims=(4,)), cpl.CPLHparams(lr=float("inf")), key, 3, 2)
+    assert err.value.field == "lr"
+
+
 def test_sac_stops_on_nan_loss_or_return(monkeypatch):
     from types import SimpleNamespace
 

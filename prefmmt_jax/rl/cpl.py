@@ -31,6 +31,7 @@ import numpy as np
 import optax
 
 from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.finite import check_hparam
 from prefmmt_jax.rl.iql import NetState, drive_chunks
 from prefmmt_jax.rl.networks import NormalTanhPolicy, check_network_settings, network_dtype
 
@@ -132,6 +133,16 @@ def lr_at(config: CPLConfig, hparams: CPLHparams, step) -> jax.Array:
 _ADAM = optax.scale_by_adam()
 
 
+def check_hparams(hparams: CPLHparams) -> CPLHparams:
+    """Refuse NaN / inf / out-of-range settings (every entry of a sweep) before anything trains."""
+    check_hparam("lr", hparams.lr)
+    check_hparam("alpha", hparams.alpha)
+    check_hparam("contrastive_bias", hparams.contrastive_bias, maximum=1.0)
+    check_hparam("bc_coeff", hparams.bc_coeff, allow_equal=True)
+    check_hparam("discount", hparams.discount, maximum=1.0)
+    return hparams
+
+
 def _as_float32(hparams):
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), hparams)
 
@@ -166,13 +177,13 @@ _init_state_jit = jax.jit(_init_state, static_argnums=(0, 3, 4))
 
 
 def init_state(config: CPLConfig, hparams: CPLHparams, key, obs_dim: int, act_dim: int) -> CPLState:
-    return _init_state_jit(config, _as_float32(hparams), key, int(obs_dim), int(act_dim))
+    return _init_state_jit(config, _as_float32(check_hparams(hparams)), key, int(obs_dim), int(act_dim))
 
 
 def init_runs(keys, hparams: CPLHparams, config: CPLConfig, obs_dim: int, act_dim: int) -> CPLState:
     """R runs: keys [R]; hparams all scalars (shared) or all [R] (one per run)."""
     n_runs = keys.shape[0]
-    hparams = _as_float32(hparams)
+    hparams = _as_float32(check_hparams(hparams))
     dims = {x.ndim for x in jax.tree_util.tree_leaves(hparams)}
     if dims not in ({0}, {1}) or (dims == {1} and any(
             x.shape[0] != n_runs for x in jax.tree_util.tree_leaves(hparams))):

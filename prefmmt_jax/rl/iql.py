@@ -26,7 +26,7 @@ import numpy as np
 import optax
 
 from prefmmt_jax.errors import PrefMMTInputError
-from prefmmt_jax.finite import check_finite_metrics, check_finite_scores
+from prefmmt_jax.finite import check_finite_metrics, check_finite_scores, check_hparam
 from prefmmt_jax.rl.networks import (DoubleCritic, NormalTanhPolicy, ValueCritic, check_network_settings, network_dtype,
                                      polyak)
 from prefmmt_jax.rl.replay import dataset_size, sample_batch
@@ -100,6 +100,17 @@ class IQLHparams:
             raise PrefMMTInputError(f"unknown IQL preset {name!r}", field="preset",
                                     expected=f"one of {sorted(presets)}")
         return presets[name](**overrides)
+
+
+def check_hparams(hparams: IQLHparams) -> IQLHparams:
+    """Refuse NaN / inf / out-of-range settings (every entry of a sweep) before anything trains."""
+    for name in ("actor_lr", "critic_lr", "value_lr"):
+        check_hparam(name, getattr(hparams, name))
+    check_hparam("expectile", hparams.expectile, maximum=1.0)
+    check_hparam("temperature", hparams.temperature, allow_equal=True)  # 0: plain behaviour cloning
+    check_hparam("discount", hparams.discount, allow_equal=True, maximum=1.0)
+    check_hparam("tau", hparams.tau, maximum=1.0)
+    return hparams
 
 
 def stack_hparams(hparams: Sequence[IQLHparams]) -> IQLHparams:
@@ -266,7 +277,7 @@ def init_state(config: IQLConfig, hparams: IQLHparams, key: jax.Array, obs_dim: 
 
     Jitted as a whole: eager init compiles every small op (orthogonal init's QR per shape) apart.
     """
-    return _init_state_jit(config, _as_float32(hparams), key, int(obs_dim), int(act_dim))
+    return _init_state_jit(config, _as_float32(check_hparams(hparams)), key, int(obs_dim), int(act_dim))
 
 
 def _init_state(config: IQLConfig, hparams: IQLHparams, key: jax.Array, obs_dim: int,
@@ -289,7 +300,7 @@ def init_runs(keys: jax.Array, hparams: IQLHparams, config: IQLConfig, obs_dim: 
               act_dim: int) -> IQLState:
     """R runs at once: `keys` [R] (or [R,2] raw keys); hparams shared (scalars) or per run ([R])."""
     n_runs = keys.shape[0]
-    hparams = _as_float32(hparams)
+    hparams = _as_float32(check_hparams(hparams))
     leaf_dims = {x.ndim for x in jax.tree_util.tree_leaves(hparams)}
     if leaf_dims == {0}:
         hp_axis = None
