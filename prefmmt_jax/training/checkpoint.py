@@ -86,13 +86,13 @@ def _json_safe(value):
 
 
 def _write_dir_atomically(path: str, leaves: list, meta: dict, names: list[str] | None = None) -> str:
-    require_finite_tree(list(leaves), "checkpoint " + os.path.basename(os.fspath(path)), file=os.fspath(path),
-                        paths=names)
     path = os.path.abspath(os.fspath(path))
+    arrays = {f"leaf_{i:05d}": np.asarray(jax.device_get(leaf)) for i, leaf in enumerate(leaves)}
+    # a diverged model is never written, under any name (best, final, resume checkpoint)
+    require_finite_tree(list(arrays.values()), "checkpoint " + os.path.basename(path), file=path, paths=names)
     parent = os.path.dirname(path)
     tmp = temp_dir(parent, prefix="." + os.path.basename(path) + ".tmp-")
     try:
-        arrays = {f"leaf_{i:05d}": np.asarray(jax.device_get(leaf)) for i, leaf in enumerate(leaves)}
         with output_errors(tmp):
             ocp.PyTreeCheckpointer().save(os.path.join(tmp, ARRAYS_DIR), args=ocp.args.PyTreeSave(arrays))
             with open(os.path.join(tmp, META_FILE), "w") as handle:
