@@ -26,6 +26,7 @@ import numpy as np
 import optax
 
 from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.finite import check_finite_metrics, check_finite_scores, check_hparam
 from prefmmt_jax.rl.networks import (DoubleCritic, NormalTanhPolicy, ValueCritic, check_network_settings, network_dtype,
                                      polyak)
 from prefmmt_jax.rl.replay import dataset_size, sample_batch
@@ -99,6 +100,17 @@ class IQLHparams:
             raise PrefMMTInputError(f"unknown IQL preset {name!r}", field="preset",
                                     expected=f"one of {sorted(presets)}")
         return presets[name](**overrides)
+
+
+def check_hparams(hparams: IQLHparams) -> IQLHparams:
+    """Refuse NaN / inf / out-of-range settings (every entry of a sweep) before anything trains."""
+    for name in ("actor_lr", "critic_lr", "value_lr"):
+        check_hparam(name, getattr(hparams, name))
+    check_hparam("expectile", hparams.expectile, maximum=1.0)
+    check_hparam("temperature", hparams.temperature, allow_equal=True)  # 0: plain behaviour cloning
+    check_hparam("discount", hparams.discount, allow_equal=True, maximum=1.0)
+    check_hparam("tau", hparams.tau, maximum=1.0)
+    return hparams
 
 
 def stack_hparams(hparams: Sequence[IQLHparams]) -> IQLHparams:
@@ -265,7 +277,7 @@ def init_state(config: IQLConfig, hparams: IQLHparams, key: jax.Array, obs_dim: 
 
     Jitted as a whole: eager init compiles every small op (orthogonal init's QR per shape) apart.
     """
-    return _init_state_jit(config, _as_float32(hparams), key, int(obs_dim), int(act_dim))
+    return _init_state_jit(config, _as_float32(check_hparams(hparams)), key, int(obs_dim), int(act_dim))
 
 
 def _init_state(config: IQLConfig, hparams: IQLHparams, key: jax.Array, obs_dim: int,
@@ -288,7 +300,7 @@ def init_runs(keys: jax.Array, hparams: IQLHparams, config: IQLConfig, obs_dim: 
               act_dim: int) -> IQLState:
     """R runs at once: `keys` [R] (or [R,2] raw keys); hparams shared (scalars) or per run ([R])."""
     n_runs = keys.shape[0]
-    hparams = _as_float32(hparams)
+    hparams = _as_float32(check_hparams(hparams))
     leaf_dims = {x.ndim for x in jax.tree_util.tree_leaves(hparams)}
     if leaf_dims == {0}:
         hp_axis = None
@@ -430,7 +442,8 @@ def drive_chunks(update: Callable, state, n_steps: int, eval_every: Optional[int
     """Alternate fused chunks and evaluations; evaluations at eval_every, 2*eval_every, ...
     (IQL's `i % eval_interval == 0` for i >= 1). Returns (state, history [(step, score)], metrics).
     `on_eval(row)` gets {"step", "score", <last chunk's metrics>} at every evaluation (e.g. a
-    `prefmmt_jax.tracking.RunTracker.log`)."""
+    `prefmmt_jax.tracking.RunTracker.log`).
+    A NaN / inf metric or score raises `DivergenceError` (IQL and CPL alike)."""
     from tqdm.auto import tqdm
 
     boundaries = set(range(chunk_size, n_steps + 1, chunk_size)) | {n_steps}
@@ -442,8 +455,10 @@ def drive_chunks(update: Callable, state, n_steps: int, eval_every: Optional[int
             state, metrics = update(state, stop - done)
             bar.update(stop - done)
             done = stop
+            check_finite_metrics(metrics, desc, done)  # a diverged run stops here, unrecorded
             if eval_fn is not None and eval_every and done % eval_every == 0:
                 score = eval_fn(state)
+                check_finite_scores(score, desc, done)
                 history.append((done, score))
                 bar.set_postfix(score=np.round(np.asarray(score), 2).tolist())
                 if on_eval is not None:

@@ -21,6 +21,7 @@ import numpy as np
 from prefmmt_jax import parallel as par
 from prefmmt_jax.data import content_hash
 from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.finite import check_finite_metrics
 from prefmmt_jax.table1.config import Table1Config, TaskSpec
 from prefmmt_jax.table1.records import RunResult
 from prefmmt_jax.table1.runner import Stages, TaskData
@@ -341,6 +342,7 @@ def _train_and_evaluate(cfg: Table1Config, data: TaskData, actor, update, states
             seconds["train"] += time.perf_counter() - t0
             bar.update(stop - done)
             done = stop
+            check_finite_metrics(metrics, desc, stop, n_runs=n_real)  # a NaN policy can still "score" 0 %
             if stop in points:
                 t0 = time.perf_counter()
                 keys = jax.vmap(lambda k: jax.random.fold_in(k, stop))(eval_keys)
