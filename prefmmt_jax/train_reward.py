@@ -14,7 +14,8 @@ Inputs
 - `--selection split` (default, disjoint train / held-out) or `last_k` (PT: held-out ⊂ train).
 
 Outputs in the run dir `{output_dir}/{env}/{model_type}/s{seed}` (PT's layout without `comment`):
-`metrics.csv`, `metrics.json`, `learning_curves.png`, `best_reward_model/` and
+`metrics.csv`, `metrics.json`, `learning_curves.png`, `analysis/` (held-out agreement with the
+teachers and, for PrefMMT / PT, attention plots: `prefmmt_jax.analysis`), `best_reward_model/` and
 `final_reward_model/` (orbax + JSON; `load_reward_model(run_dir)`), `checkpoints/` (resume: rerun
 the same command), and with `--export_pt` PT's `best_model.pkl` / `model.pkl`.
 """
@@ -179,6 +180,7 @@ def run(args) -> dict:
     variant = {k: v for k, v in vars(args).items()}
     summary = {"env": args.env, "model_type": model_type, "preset": args.preset, "seed": args.seed,
                "dataset": dataset_path, "labels": label_path, "selection": args.selection,
+               "num_query": args.num_query, "heldout_fraction": args.heldout_fraction, "data_seed": args.data_seed,
                "n_train": len(train_labels), "n_heldout": len(held_labels), "query_len": query_len,
                "model_config": model_cfg.to_dict(), "train_config": train_cfg.to_dict(),
                "hparams": hparams.to_dict(), "best_epoch": int(result.best_epoch),
@@ -188,6 +190,9 @@ def run(args) -> dict:
     write_metrics(run_dir, result.history, summary)
     if result.history:
         plot_curves(os.path.join(run_dir, "learning_curves.png"), result.history, f"{model_type} {args.env}")
+    from prefmmt_jax.analysis.report import analyze_training_run   # held-out agreement, Fig. 3 / 4
+    analyze_training_run(run_dir, qdata, labels, train_labels, seed=args.seed, raw=raw, log=print,
+                         title=f"{model_type} on {args.env}, seed {args.seed} ({args.preset} preset)")
     if args.export_pt:
         from prefmmt_jax.compat.export import export_pt_checkpoint
         export_pt_checkpoint(run_dir, result.state, best_params=result.best_params, variant=variant,

@@ -1,0 +1,145 @@
+"""Learned rewards and attention weights along one trajectory: the paper's Fig. 4.
+
+For a window of a trajectory (at most the training segment length), one forward pass gives the
+rewards r̂_t and the model's attention maps (``aux``). Each map becomes one series over the window's
+steps: the attention a step receives, relative to uniform attention, averaged over layers, heads
+and the queries that may see it:
+
+    w_j = mean_{i : allowed(i, j)} a_ij · n_i,      n_i = number of keys query i may see,
+
+so uniform attention gives w_j = 1 everywhere; a causal map's early steps are not favoured merely
+because more queries can see them. For the figure each series is divided by its maximum over the
+window (the paper plots "normalised" weights; it does not say how), so all lie in [0, 1].
+
+Series per model (``ATTENTION_SERIES``):
+- PrefMMT, PrefIntra, PrefInter: ``state intra-modal`` / ``action intra-modal`` (causal
+  self-attention of each stream), ``inter-modal`` (causal cross-attention, both directions
+  pooled: state queries over action keys and action queries over state keys);
+- PT: ``preference attention`` (bidirectional over the window: w_j is, up to the factor n, the weight
+  of r̂_j in PT's segment score).
+
+``pick_trajectories`` chooses the windows: a successful and a failed episode where the data record
+success, else the episodes with the highest and the lowest return.
+"""
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+from prefmmt_jax.errors import PrefMMTInputError
+
+# model name -> series name -> (aux["attention"] keys averaged together, causal)
+_MMT = {"state intra-modal": (("intra_state",), True), "action intra-modal": (("intra_action",), True),
+        "inter-modal": (("inter_state", "inter_action"), True)}
+ATTENTION_SERIES = {"PrefMMT": _MMT, "PrefIntra": _MMT, "PrefInter": _MMT,
+                    "PT": {"preference attention": (("preference_attention",), False)}}
+
+
+def has_attention_series(model_name: str) -> bool:
+    return model_name in ATTENTION_SERIES
+
+
+def received_attention(weights, valid, causal: bool) -> np.ndarray:
+    """weights [..., T, T] (query, key) of one sequence, valid [T] -> w [T] (see the module doc);
+    0 at invalid steps."""
+    a = np.asarray(weights, np.float64)
+    a = a.reshape((-1,) + a.shape[-2:])               # [maps, T, T]
+    valid = np.asarray(valid, bool)
+    length = valid.shape[0]
+    if a.shape[-2:] != (length, length):
+        raise PrefMMTInputError(f"attention of shape {a.shape[-2:]} for {length} steps", field="attention",
+                                expected=f"[..., {length}, {length}]")
+    allowed = valid[:, None] & valid[None, :]
+    if causal:
+        allowed &= np.tril(np.ones((length, length), bool))
+    n_visible = allowed.sum(1)                          # per query
+    seen_by = allowed.sum(0)                            # per key
+    relative = (a * n_visible[None, :, None] * allowed[None]).sum(1)    # [maps, T]: sum over queries
+    w = np.where(seen_by > 0, relative.mean(0) / np.maximum(seen_by, 1), 0.0)
+    return w
+
+
+def _apply(reward_model, observations, actions):
+    from prefmmt_jax.data.queries import PT_CLIP_ACTION
+    obs = np.asarray(observations, np.float32)[None]
+    act = np.clip(np.asarray(actions, np.float32), -PT_CLIP_ACTION, PT_CLIP_ACTION)[None]
+    rewards, aux = reward_model.rewards_and_aux(obs, act)
+    return np.asarray(rewards[0], np.float64), aux
+
+
+def attention_series(reward_model, observations, actions) -> dict:
+    """One window [T,O], [T,A] -> {"rewards": [T], "attention": {series: w [T]}} (module doc)."""
+    name = reward_model.name
+    if name not in ATTENTION_SERIES:
+        raise PrefMMTInputError(f"{name} has no attention to show", field="model_type",
+                                expected=" | ".join(ATTENTION_SERIES))
+    rewards, aux = _apply(reward_model, observations, actions)
+    maps = dict(aux.get("attention", {}))
+    if "preference_attention" in aux:
+        maps["preference_attention"] = aux["preference_attention"]
+    valid = np.ones(rewards.shape[0], bool)
+    out = {}
+    for series, (keys, causal) in ATTENTION_SERIES[name].items():
+        present = [np.asarray(maps[k]) for k in keys if k in maps]
+        if not present:
+            continue          # an ablation without that encoder
+        # every map [L?, B=1, H?, T, T] -> [maps, T, T]
+        stacked = np.concatenate([m.reshape((-1,) + m.shape[-2:]) for m in present])
+        out[series] = received_attention(stacked, valid, causal)
+    return {"rewards": rewards, "attention": out}
+
+
+def _first_success(success, start, stop):
+    hits = np.flatnonzero(np.asarray(success[start:stop]) > 0.5)
+    return int(start + hits[0]) if hits.size else None
+
+
+def pick_trajectories(dataset: Mapping[str, np.ndarray], length: int, success=None) -> list[dict]:
+    """Two windows of at most ``length`` steps: {"label", "episode", "start", "stop" (transition rows),
+    "episode_step" (the window's first step within its episode), "return", "success"}. With ``success`` (per transition, aligned with ``dataset``) and both kinds present: the
+    successful episode of highest return (its window ends a quarter window after the first success)
+    and the failed one of lowest return (its first steps); else the best and worst episode by return
+    (their first steps)."""
+    from prefmmt_jax.data.d4rl import dones_float, trajectory_bounds
+    dones = dataset["dones_float"] if "dones_float" in dataset else dones_float(dataset)
+    starts, stops = trajectory_bounds(dones)
+    if starts.size == 0:
+        raise PrefMMTInputError("the dataset has no episodes", field="observations", expected="transitions")
+    rewards = np.asarray(dataset["rewards"], np.float64).reshape(-1)
+    returns = np.asarray([rewards[a:b].sum() for a, b in zip(starts, stops)])
+    solved = None
+    if success is not None:
+        success = np.asarray(success).reshape(-1)
+        if success.shape[0] != rewards.shape[0]:
+            raise PrefMMTInputError(f"success has {success.shape[0]} steps for {rewards.shape[0]} transitions",
+                                    field="success", expected="one flag per transition")
+        solved = np.asarray([_first_success(success, a, b) is not None for a, b in zip(starts, stops)])
+        if solved.all() or not solved.any():
+            solved = None
+
+    def window(ep, label, anchor=None):
+        a, b = int(starts[ep]), int(stops[ep])
+        start = a if anchor is None else max(a, min(anchor + length // 4 + 1, b) - length)
+        stop = min(b, start + length)
+        return {"label": label, "episode": int(ep), "start": start, "stop": stop, "episode_step": start - a,
+                "return": float(returns[ep]),
+                "success": None if solved is None else bool(solved[ep])}
+
+    if solved is not None:
+        good = np.flatnonzero(solved)
+        bad = np.flatnonzero(~solved)
+        best, worst = good[np.argmax(returns[good])], bad[np.argmin(returns[bad])]
+        return [window(best, "successful", _first_success(success, starts[best], stops[best])),
+                window(worst, "failed")]
+    return [window(int(np.argmax(returns)), "best return"), window(int(np.argmin(returns)), "worst return")]
+
+
+def success_flags(raw: Mapping[str, np.ndarray], n_transitions: int):
+    """``infos/success`` of a raw D4RL-format dict aligned with its ``qlearning_dataset`` output (the
+    rows that loop keeps), or None when the file records no success or has no timeouts to align by."""
+    if "infos/success" not in raw or "timeouts" not in raw:
+        return None
+    from prefmmt_jax.generate.preferences import kept_rows
+    flags = np.asarray(raw["infos/success"])[kept_rows(raw)]
+    return flags if flags.shape[0] == n_transitions else None

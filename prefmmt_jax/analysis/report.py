@@ -1,0 +1,168 @@
+"""One task's analysis of its reward models, written to a folder: the JSON and the figures.
+
+    analyze_reward_models(models, dataset, labels_by_teacher, out_dir, title=...) -> report dict
+
+writes ``<out_dir>/preferences.json`` (every model and seed against every teacher, the seed summary
+per model, the Fig. 4 series, the context and provenance), ``preferences.png`` (Fig. 3) and, for the
+models with attention, ``attention_<method>_<k>.png`` (Fig. 4, one per chosen trajectory).
+``heldout_pairs`` picks the pairs to score: those of the label pool that training never saw.
+"""
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+from typing import Mapping
+
+import numpy as np
+
+from prefmmt_jax.analysis import agreement, attention, figures
+from prefmmt_jax.analysis.preferences import INDECISION_BAND, summarize_seeds
+from prefmmt_jax.data.atomic import atomic_write_bytes
+from prefmmt_jax.data.labels import PreferenceLabels
+from prefmmt_jax.errors import PrefMMTInputError
+
+REPORT_FILE = "preferences.json"
+FIGURE_FILE = "preferences.png"
+HELDOUT_LIMIT = 500          # unseen pairs scored per task at most (the last ones of the pool)
+
+
+def _json_safe(x):
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _json_safe(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def heldout_pairs(labels_by_teacher: Mapping[str, PreferenceLabels], train: PreferenceLabels,
+                  limit: int | None = HELDOUT_LIMIT) -> tuple[dict, str]:
+    """({teacher: labels on pairs training never saw}, description). When the file has no unseen pair
+    (e.g. 100 labels, all used), the training pairs are scored and the description says so."""
+    out, notes = {}, set()
+    for teacher, labels in labels_by_teacher.items():
+        keep = agreement.unseen_positions(labels, train, limit)
+        if keep.size:
+            out[teacher] = labels.subset(keep)
+            notes.add(f"{keep.size} pairs not used in training")
+        else:   # every pair of the file trained the model
+            n = len(labels) if limit is None else min(limit, len(labels))
+            out[teacher] = labels.subset(np.arange(len(labels) - n, len(labels)))
+            notes.add(f"{n} TRAINING pairs (the label file has no unseen pair)")
+    return out, "; ".join(sorted(notes))
+
+
+def analyze_reward_models(models: Mapping[str, Mapping[int, object]], dataset, labels_by_teacher, out_dir, *,
+                          title: str, band: float = INDECISION_BAND, pairs_note: str = "",
+                          attention_length: int | None = None, success=None, context: Mapping | None = None,
+                          log=None) -> dict:
+    """``models[method][seed]`` = ``RewardModel``; ``labels_by_teacher`` = the pairs to score (see
+    ``heldout_pairs``). Fig. 4 uses each attention model's first seed on ``pick_trajectories``
+    windows of ``attention_length`` steps (default: the labels' segment length)."""
+    from prefmmt_jax.provenance import provenance
+
+    if not models:
+        raise PrefMMTInputError("no reward models to analyse", field="models", expected="at least one")
+    out_dir = pathlib.Path(out_dir)
+    per_model = {}
+    summaries = {}
+    for method, by_seed in models.items():
+        seeds = {int(s): agreement.heldout_agreement(m, dataset, labels_by_teacher, band=band)
+                 for s, m in sorted(by_seed.items())}
+        per_model[method] = seeds
+        summaries[method] = {t: summarize_seeds([seeds[s][t] for s in seeds]) for t in labels_by_teacher}
+    teachers = list(labels_by_teacher)
+    fig_path = figures.plot_confusions(summaries, out_dir / FIGURE_FILE, title, teachers)
+
+    length = int(attention_length or next(iter(labels_by_teacher.values())).query_len)
+    attention_out = {}
+    windows = None
+    for method, by_seed in models.items():
+        if not attention.has_attention_series(method):
+            continue
+        windows = windows or attention.pick_trajectories(dataset, length, success)
+        seed = min(by_seed)
+        attention_out[method] = []
+        for k, win in enumerate(windows):
+            s, e = win["start"], win["stop"]
+            series = attention.attention_series(by_seed[seed], dataset["observations"][s:e],
+                                                dataset["actions"][s:e])
+            png = out_dir / f"attention_{method}_{k}.png"
+            label = f"{win['label']} episode {win['episode']} (return {win['return']:.1f})"
+            figures.plot_attention(series, png, f"{title}\n{method} seed {seed}: {label}",
+                                  first_step=win["episode_step"])
+            attention_out[method].append(dict(win, seed=seed, png=png.name,
+                                              rewards=series["rewards"], attention=series["attention"]))
+    report = {"title": title, "context": dict(context or {}), "pairs": pairs_note, "indecision_band": band,
+              "teachers": {t: {"n_pairs": len(l), "rule": l.metadata.get("rule"),
+                               "markovian": l.metadata.get("markovian")} for t, l in labels_by_teacher.items()},
+              "models": {m: {"seeds": per_model[m], "summary": summaries[m]} for m in per_model},
+              "attention": attention_out, "figure": fig_path.name, "provenance": provenance()}
+    report = _json_safe(report)
+    atomic_write_bytes(out_dir / REPORT_FILE, (json.dumps(report, indent=1, sort_keys=True) + "\n").encode())
+    if log:
+        log(render_report_summary(report))
+    return report
+
+
+def load_report(path) -> dict:
+    path = pathlib.Path(path)
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise PrefMMTInputError(f"cannot read the analysis ({err})", file=str(path),
+                                expected="a preferences.json written by prefmmt_jax.analysis") from err
+
+
+def _cell(summary: Mapping, key: str) -> str:
+    v, sd = summary.get(key), summary.get(f"{key}_std")
+    if v is None:
+        return "n/a"
+    if summary.get("n_seeds", 1) > 1 and sd is not None:
+        return f"{v:.2f} ± {sd:.2f}"
+    return f"{v:.2f}"
+
+
+def report_rows(report: Mapping) -> tuple[list[str], list[list[str]]]:
+    """(header, rows) of the per-model table: accuracy and COR against each teacher."""
+    teachers = list(report["teachers"])
+    header = ["model", "seeds"] + [f"{t}: {k}" for t in teachers for k in ("acc", "COR")]
+    rows = []
+    for method, entry in report["models"].items():
+        summary = entry["summary"]
+        n_seeds = next(iter(summary.values()))["n_seeds"] if summary else 0
+        rows.append([method, str(n_seeds)] + [_cell(summary[t], k) for t in teachers for k in ("accuracy", "cor")])
+    return header, rows
+
+
+def render_report_summary(report: Mapping) -> str:
+    """A fixed-width table for the terminal."""
+    header, rows = report_rows(report)
+    widths = [max(len(r[i]) for r in [header] + rows) for i in range(len(header))]
+    lines = [report["title"], f"pairs: {report['pairs']}; indecision band ±{report['indecision_band']}"]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in [header] + rows]
+    return "\n".join(lines)
+
+
+def analyze_training_run(run_dir, dataset, labels: PreferenceLabels, train_labels: PreferenceLabels, *,
+                         seed: int = 0, raw=None, title: str | None = None, out_dir=None, log=None) -> dict:
+    """``prefmmt-train-reward``'s analysis: its best model against the label file's teacher (and PT's
+    scripted teacher on the same pairs) on the pairs it did not train on, into ``<run_dir>/analysis``."""
+    from prefmmt_jax.training.reward_model import load_reward_model
+
+    model = load_reward_model(str(run_dir))
+    teachers = agreement.teachers_for([labels], dataset)
+    pairs, note = heldout_pairs(teachers, train_labels)
+    success = attention.success_flags(raw, len(dataset["rewards"])) if raw is not None else None
+    title = title or f"{model.name} seed {seed}: agreement with the teachers"
+    return analyze_reward_models({model.name: {int(seed): model}}, dataset, pairs,
+                                 pathlib.Path(out_dir or pathlib.Path(run_dir) / "analysis"), title=title,
+                                 pairs_note=note, success=success, log=log,
+                                 context={"run_dir": str(run_dir), "labels": labels.metadata.get("path"),
+                                          "model": model.name, "seed": int(seed)})
