@@ -82,6 +82,39 @@ def test_shapes_and_aux(name):
         np.testing.assert_array_equal(np.asarray(aux["score_terms"]), np.asarray(rewards))
 
 
+@pytest.mark.parametrize("name", ("PrefMMT", "PrefInter", "PT"))
+def test_attention_weights_are_normalised_causal_and_give_fig4_series(name):
+    """Every map's rows sum to 1, padded keys get 0, causal maps see no future step; PT's preference
+    attention is bidirectional. The Fig. 4 series (prefmmt_jax.analysis) come from these maps."""
+    from prefmmt_jax.analysis.attention import ATTENTION_SERIES, series_from_aux
+    compiled = _model(name)
+    obs, act, timesteps, mask = _batch(seed=4)
+    mask, timesteps = mask.at[1, :2].set(0.0), timesteps.at[1, :2].set(0)   # row 1 starts with padding
+    rewards, aux, _ = compiled.evaluate(compiled.variables, obs, act, timesteps, mask)
+    maps = {k: np.asarray(v) for k, v in aux["attention"].items()}
+    future = np.triu(np.ones((T, T), bool), k=1)
+    for key, w in maps.items():
+        np.testing.assert_allclose(w.sum(-1), 1.0, atol=1e-5)
+        steps = w.shape[-1]
+        fut = np.triu(np.ones((steps, steps), bool), k=1)
+        assert np.all(w[..., fut] == 0.0), key                               # causal: no future key
+        pad = np.repeat(np.asarray(mask[1]) == 0, steps // T)
+        assert np.all(w[:, 1][..., ~pad, :][..., pad] == 0.0), key           # valid queries skip padding
+    if name == "PT":
+        pref = np.asarray(aux["preference_attention"])
+        np.testing.assert_allclose(pref.sum(-1), 1.0, atol=1e-5)
+        assert np.all(pref[1][:, :2] == 0.0) and np.min(pref[0][future]) > 0   # bidirectional, padding hidden
+    for index, valid in ((0, None), (1, np.asarray(mask[1]) > 0)):
+        series = series_from_aux(name, rewards, aux, index, valid)
+        expected = {s for s, (keys, _) in ATTENTION_SERIES[name].items()
+                    if any(k in maps or k in aux for k in keys)}
+        assert set(series["attention"]) == expected and len(expected) >= 1
+        for w in series["attention"].values():
+            assert w.shape == (T,) and np.all(w >= 0) and np.all(np.isfinite(w))
+            if valid is not None:
+                assert np.all(w[:2] == 0) and np.all(w[2:] > 0)
+
+
 def test_bad_input_shapes_are_rejected():
     compiled = _model("PrefMMT")
     obs, act, timesteps, mask = _batch()

@@ -136,6 +136,39 @@ def test_runner_reruns_records_made_under_other_settings(tmp_path):
     assert checkpoint_dir(cfg.replace(reward_epochs=7), "hopper-medium-replay", "PT", 0) != d
 
 
+def test_runner_analyses_every_trained_reward_model_and_prints_it_first(tmp_path):
+    """The analysis stage sees every reward model of the task (checkpoints ready), once per task, and
+    its report heads the printed output; a report of other reward settings is left out."""
+    import dataclasses
+    from prefmmt_jax.table1.runner import reward_fingerprint
+    from prefmmt_jax.table1.stages import analysis_dir
+
+    cfg = small_config(tmp_path, tasks=("hopper-medium-replay", "drawer-open"), methods=("IQL", "MR", "PT", "CPL"))
+    stages, calls, _ = counting_stages()
+    seen = []
+
+    def analyze(cfg_, data, queries, dirs, log=print):
+        seen.append((data.spec.name, {m: sorted(d) for m, d in dirs.items()}))
+        fp = reward_fingerprint(cfg_, data.spec.name) if data.spec.name == "hopper-medium-replay" else "stale"
+        rep = {"title": f"analysis of {data.spec.name}", "pairs": "9 pairs", "indecision_band": 0.1,
+               "context": {"reward_fingerprint": fp, "preset": cfg_.preset}, "figure": "preferences.png",
+               "teachers": {"synthetic": {}},
+               "models": {"PT": {"summary": {"synthetic": {"n_seeds": 2, "accuracy": 0.75, "accuracy_std": 0.05,
+                                                           "cor": 0.5, "cor_std": 0.1}}}}}
+        path = analysis_dir(cfg_, data.spec.name) / "preferences.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(rep))
+
+    lines = []
+    run_table1(cfg, dataclasses.replace(stages, analyze_rewards=analyze), progress=False, log=lines.append)
+    assert seen == [(t, {"MR": [0, 1], "PT": [0, 1]}) for t in ("hopper-medium-replay", "drawer-open")]
+    text = "\n".join(lines)
+    assert "analysis of hopper-medium-replay" in text and "analysis of drawer-open" not in text
+    assert text.index("0.75 ± 0.05") < text.index("Table 1, QUICK preset")     # the headline comes first
+    pref = (pathlib.Path(cfg.results_dir) / "preferences.md").read_text()
+    assert "| PT | 2 | 0.75 ± 0.05 | 0.50 ± 0.10 | n/a |" in pref
+
+
 def test_iql_speed_knobs_reach_iql_and_only_their_records_rerun(tmp_path, monkeypatch):
     """`iql_compute_dtype` / `iql_adam_moments`: float32 (the default) leaves the fingerprint as it
     was, so earlier records stay valid; bfloat16 enters it (IQL reruns) and reaches IQLConfig."""
@@ -200,18 +233,19 @@ def test_records_round_trip_and_torn_last_line(tmp_path):
 
 
 # ----------------------------------------------------------------------------- table
-def _rec(task, method, seed, score):
-    return make_record(task, method, seed, "quick", "generated", RunResult(score, ((1, score),)))
+def _rec(task, method, seed, score, source="generated"):
+    return make_record(task, method, seed, "quick", source, RunResult(score, ((1, score),)))
 
 
 def test_table_renders_with_paper_numbers_domain_averages_and_best_marks():
     recs = []
-    # hand-made scores: gym tasks hopper-mr and walker-me, 2 seeds; one MetaWorld task
+    # hand-made scores: gym tasks hopper-mr and walker-me on the paper's data, 3 seeds (a, b, mean);
+    # one MetaWorld task on generated data, 1 seed
     gym = {"hopper-medium-replay": {"IQL": (100, 100), "MR": (10, 20), "PT": (30, 50), "PrefMMT": (40, 44)},
            "walker2d-medium-expert": {"IQL": (0, 0), "MR": (70, 90), "PT": (1, 3), "PrefMMT": (60, 60)}}
     for task, cells in gym.items():
         for m, (a, b) in cells.items():
-            recs += [_rec(task, m, 0, a), _rec(task, m, 1, b)]
+            recs += [_rec(task, m, s, v, "pt_d4rl") for s, v in enumerate((a, b, (a + b) / 2))]
     recs += [_rec("drawer-open", "CPL", 0, 12.0)]
     tasks = ("hopper-medium-replay", "walker2d-medium-expert", "drawer-open")
     rows = render.build_rows(recs, tasks)
@@ -219,38 +253,64 @@ def test_table_renders_with_paper_numbers_domain_averages_and_best_marks():
     assert [r.name for r in rows] == ["hopper-medium-replay", "walker2d-medium-expert", "gym",
                                       "drawer-open", "metaworld"]
     h = by["hopper-medium-replay"]
-    assert h.cells["MR"].mean == 15 and h.cells["MR"].std == 5 and h.cells["MR"].n == 2
+    assert h.cells["MR"].mean == 15 and h.cells["MR"].std == pytest.approx(np.std([10, 20, 15])) and h.cells["MR"].n == 3
     assert h.best == ("PrefMMT",)               # 42 beats 40; oracle IQL (100) excluded
     assert by["walker2d-medium-expert"].best == ("MR",)
     avg = by["gym"]
     # mean of task means and mean of task stds, as in the paper
-    assert avg.cells["PT"].mean == pytest.approx((40 + 2) / 2) and avg.cells["PT"].std == pytest.approx((10 + 1) / 2)
-    assert avg.cells["MR"].mean == pytest.approx((15 + 80) / 2) and avg.cells["MR"].std == pytest.approx(7.5)
+    assert avg.cells["PT"].mean == pytest.approx((40 + 2) / 2)
+    assert avg.cells["PT"].std == pytest.approx((np.std([30, 50, 40]) + np.std([1, 3, 2])) / 2)
+    assert avg.cells["MR"].mean == pytest.approx((15 + 80) / 2)
     assert avg.cells["PrefMMT"].mean == pytest.approx(51.0) and avg.best == ("PrefMMT",)  # 51 > 47.5
     # a partial domain: the paper's average over the same 2 tasks (84.40, 113.00; 2.45, 0.57)
     assert avg.paper["PrefMMT"] == pytest.approx(((84.40 + 113.00) / 2, (2.45 + 0.57) / 2))
-    assert by["metaworld"].cells["CPL"].mean == 12.0 and by["metaworld"].best == ("CPL",)
-    # ties: every tied method is marked
-    tied = render.build_rows([_rec("drawer-open", m, 0, 7.0) for m in ("IQL", "MR", "PT")] +
-                             [_rec("drawer-open", "CPL", 0, 3.0)], ["drawer-open"])
+    assert by["metaworld"].cells["CPL"].mean == 12.0
+    assert by["metaworld"].best == ()           # one seed: no best is marked
+    # ties: every tied method is marked (from 3 seeds on); fewer seeds: none
+    three = lambda m, v: [_rec("drawer-open", m, s, v) for s in range(3)]
+    tied = render.build_rows(three("IQL", 7.0) + three("MR", 7.0) + three("PT", 7.0) + three("CPL", 3.0),
+                             ["drawer-open"])
     assert tied[0].best == ("MR", "PT")
-    all_zero = render.build_rows([_rec("drawer-open", m, 0, 0.0) for m in ("MR", "PT", "CPL")], ["drawer-open"])
+    two_seeds = [r for r in three("MR", 7.0) + three("CPL", 3.0) if r.seed < 2]
+    assert render.build_rows(two_seeds, ["drawer-open"])[0].best == ()
+    all_zero = render.build_rows(three("MR", 0.0) + three("PT", 0.0) + three("CPL", 0.0), ["drawer-open"])
     zero_line = [l for l in render.render_markdown(all_zero).splitlines() if l.startswith("| drawer-open")][0]
     assert all_zero[0].best == () and "**" not in zero_line
 
-    md = render.render_markdown(rows)
-    head = [l for l in md.splitlines() if l.startswith("| task")][0]
+    meta = {"preset": "quick", "seeds": [0, 1, 2], "eval_episodes": {"drawer-open": 2}, "iql_updates": 2000,
+            "reward_epochs": 30, "model_preset": "tiny", "num_query": 100,
+            "references": {"hopper-medium-replay": {"metric": "normalised", "source": "ours", "random": 14.81,
+                                                    "expert": 207.27, "note": "short SAC run"},
+                           "drawer-open": {"metric": "success"}},
+            "provenance": {"package_version": "9.9", "commit": "abc123", "libraries": {"jax": "0.1"},
+                           "python": "3.11", "timestamp": "T"}}
+    md = render.render_markdown(rows, meta=meta)
+    lines = md.splitlines()
+    assert lines[0].startswith("# Table 1, QUICK preset") and "not comparable to the paper" in lines[0]
+    assert any("smoke test" in l and l.startswith(">") for l in lines[:5])
+    head = [l for l in lines if l.startswith("| task")][0]
     for col in ("IQL (task reward)", "MR", "PrefLSTM", "PT", "CPL", "PrefIntra", "PrefInter", "PrefMMT"):
         assert f" {col} |" in head
-    hop_line = [l for l in md.splitlines() if l.startswith("| hopper-medium-replay")][0]
-    assert "**42.00 ± 2.00** (84.40 ± 2.45)" in hop_line          # ours bold, paper beside
+    hop_line = [l for l in lines if l.startswith("| hopper-medium-replay")][0]
+    assert "**42.00 ± 1.63** (84.40 ± 2.45)" in hop_line          # paper's data: ours bold, paper beside
     assert "100.00 ± 0.00 (58.25 ± 17.35)" in hop_line
     assert "– (51.12 ± 8.23)" in hop_line                          # no run of ours: paper still shown
+    drawer = [l for l in lines if l.startswith("| drawer-open")]
+    assert "12.00 (n=1)" in drawer[0] and "± 0.00" not in drawer[0] and "(34.91" not in drawer[0]
+    # generated rows: the paper's numbers in a block of their own, labelled as such
+    block = md[md.index("## The paper's numbers"):md.index("## Normalisation")]
+    assert "| drawer-open | 66.43 ± 0.98 |" in block and "hopper-medium-replay" not in block
+    assert "100 × (return − 14.81) / (207.27 − 14.81), measured in our environments. short SAC run" in md
+    assert "drawer-open: success rate (%)" in md and "commit abc123" in md and "jax 0.1" in md
     # terminal summary: the best mark sits on its own number (not in the gap after the previous cell)
-    summary = render.render_summary(rows).splitlines()
+    summary = render.render_summary(rows, meta=meta).splitlines()
+    assert summary[0] == render.table_title(meta)
     hop_sum = [l for l in summary if l.startswith("hopper-medium-replay")][0]
-    assert "*42.0± 2.0 ( 84.4)" in hop_sum and hop_sum.count("*") == 1
-    assert "Data source per task" in md and "hopper-medium-replay: generated" in md
+    assert "*42.0±1.6 ( 84.4)" in hop_sum and hop_sum.count("*") == 1
+    drawer_sum = [l for l in summary if l.startswith("drawer-open")]
+    assert "12.0 (n=1)" in drawer_sum[0] and "(" not in drawer_sum[0].replace("(n=1)", "")
+    assert len(drawer_sum) == 2 and "66.4" in drawer_sum[1]       # the paper's means, apart
+    assert "Data source per task" in md and "hopper-medium-replay: D4RL + PT human labels" in md
     csv_text = render.render_csv(rows)
     header = csv_text.splitlines()[0].split(",")
     for m in tcfg.METHODS:
@@ -258,8 +318,11 @@ def test_table_renders_with_paper_numbers_domain_averages_and_best_marks():
     hop_csv = dict(zip(header, [l for l in csv_text.splitlines() if l.startswith("hopper-medium-replay")][0].split(",")))
     assert hop_csv["PrefMMT_mean"] == "42.0000" and hop_csv["PrefMMT_paper_mean"] == "84.40"
     assert hop_csv["best_preference_method"] == "PrefMMT"
-    tex = render.render_tex(rows)
-    assert r"\textbf{42.00 $\pm$ 2.00} (84.40 $\pm$ 2.45)" in tex and r"\end{tabular}" in tex
+    tex = render.render_tex(rows, meta=meta)
+    assert r"\textbf{42.00 $\pm$ 1.63} (84.40 $\pm$ 2.45)" in tex and r"\end{tabular}" in tex
+    assert "12.00 (n=1) (" not in tex and "12.00 (n=1)" in tex and "% Table 1, QUICK preset" in tex
+    assert "\\midrule\n\\bottomrule" not in tex          # no empty rule at the end
+    assert tex.count(r"\begin{tabular}") == 2                # ours, then the paper's for generated rows
 
 
 def test_full_domain_average_shows_paper_average_and_paper_data_is_consistent():
@@ -268,10 +331,13 @@ def test_full_domain_average_shows_paper_average_and_paper_data_is_consistent():
         for m in tcfg.METHODS:
             mean = np.mean([PAPER_TABLE1[t][m][0] for t in tasks])
             assert abs(mean - PAPER_AVERAGES[domain][m][0]) < 0.02, (domain, m)
-    recs = [_rec(t, "PrefMMT", 0, 1.0) for t in tcfg.TASKS[:4]]
+    recs = [_rec(t, "PrefMMT", 0, 1.0, "pt_d4rl") for t in tcfg.TASKS[:4]]
     rows = render.build_rows(recs, tcfg.TASKS[:4])
     assert rows[-1].paper["PrefMMT"] == (88.26, 2.36)
-    assert "(88.26 ± 2.36)" in render.render_markdown(rows)
+    assert "1.00 (n=1) (88.26 ± 2.36)" in render.render_markdown(rows)
+    generated = render.render_markdown(render.build_rows([_rec(t, "PrefMMT", 0, 1.0) for t in tcfg.TASKS[:4]],
+                                                         tcfg.TASKS[:4]))
+    assert "(88.26 ± 2.36)" not in generated and "| **Gym-Average** | 75.95 ± 5.64 |" in generated
     assert PAPER_TABLE1["hopper-medium-replay"]["PrefMMT"] == (84.40, 2.45)
 
 
@@ -320,7 +386,13 @@ def test_cli_arguments_select_a_sub_table(monkeypatch, tmp_path):
     store.add(make_record("drawer-open", "PrefMMT", 0, "quick", "generated", RunResult(5.0, ((1, 5.0),)),
                           cfg.fingerprint("drawer-open")))
     assert cli.main(["--quick", "--tasks", "drawer-open", "--results_dir", str(tmp_path), "--render_only"]) == 0
-    assert "**5.00 ± 0.00** (81.21 ± 3.56)" in (tmp_path / "table1.md").read_text()
+    md = (tmp_path / "table1.md").read_text()
+    drawer = [l for l in md.splitlines() if l.startswith("| drawer-open | generated |")][0]
+    assert md.startswith("# Table 1, QUICK preset") and drawer.endswith("| 5.00 (n=1) |")
+    assert "| drawer-open | 81.21 ± 3.56 |" not in md and "81.21 ± 3.56" in md[md.index("## The paper's"):]
+    meta = json.loads((tmp_path / "table1.meta.json").read_text())
+    assert meta["preset"] == "quick" and meta["seeds"] == [0] and meta["eval_episodes"] == {"drawer-open": 2}
+    assert meta["provenance"]["package_version"] and meta["references"]["drawer-open"] == {"metric": "success"}
 
 
 # ----------------------------------------------------------------------------- real components

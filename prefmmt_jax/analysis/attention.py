@@ -60,34 +60,40 @@ def received_attention(weights, valid, causal: bool) -> np.ndarray:
     return w
 
 
-def _apply(reward_model, observations, actions):
-    from prefmmt_jax.data.queries import PT_CLIP_ACTION
-    obs = np.asarray(observations, np.float32)[None]
-    act = np.clip(np.asarray(actions, np.float32), -PT_CLIP_ACTION, PT_CLIP_ACTION)[None]
-    rewards, aux = reward_model.rewards_and_aux(obs, act)
-    return np.asarray(rewards[0], np.float64), aux
+def series_from_aux(name: str, rewards, aux: Mapping, index: int = 0, valid=None) -> dict:
+    """Sequence ``index`` of a model's output (rewards [B,T], aux) -> {"rewards": [T], "attention":
+    {series: w [T]}}; ``valid`` [T] marks its real steps (default all)."""
+    if name not in ATTENTION_SERIES:
+        raise PrefMMTInputError(f"{name} has no attention to show", field="model_type",
+                                expected=" | ".join(ATTENTION_SERIES))
+    rewards = np.asarray(rewards, np.float64)[index]
+    valid = np.ones(rewards.shape[0], bool) if valid is None else np.asarray(valid, bool)
+    maps = dict(aux.get("attention", {}))
+    if "preference_attention" in aux:
+        maps["preference_attention"] = aux["preference_attention"]
+    out = {}
+    for series, (keys, causal) in ATTENTION_SERIES[name].items():
+        # self / cross-attention maps are [L, B, H, T, T]; PT's preference attention is [B, T, T]
+        present = [np.asarray(maps[k])[index] if k == "preference_attention" else np.asarray(maps[k])[:, index]
+                   for k in keys if k in maps]
+        if present:           # an ablation lacks one encoder
+            stacked = np.concatenate([m.reshape((-1,) + m.shape[-2:]) for m in present])
+            out[series] = received_attention(stacked, valid, causal)
+    return {"rewards": rewards, "attention": out}
 
 
 def attention_series(reward_model, observations, actions) -> dict:
-    """One window [T,O], [T,A] -> {"rewards": [T], "attention": {series: w [T]}} (module doc)."""
+    """One window [T,O], [T,A] through a ``RewardModel`` (actions clipped as in training) ->
+    ``series_from_aux`` of it."""
+    from prefmmt_jax.data.queries import PT_CLIP_ACTION
     name = reward_model.name
     if name not in ATTENTION_SERIES:
         raise PrefMMTInputError(f"{name} has no attention to show", field="model_type",
                                 expected=" | ".join(ATTENTION_SERIES))
-    rewards, aux = _apply(reward_model, observations, actions)
-    maps = dict(aux.get("attention", {}))
-    if "preference_attention" in aux:
-        maps["preference_attention"] = aux["preference_attention"]
-    valid = np.ones(rewards.shape[0], bool)
-    out = {}
-    for series, (keys, causal) in ATTENTION_SERIES[name].items():
-        present = [np.asarray(maps[k]) for k in keys if k in maps]
-        if not present:
-            continue          # an ablation without that encoder
-        # every map [L?, B=1, H?, T, T] -> [maps, T, T]
-        stacked = np.concatenate([m.reshape((-1,) + m.shape[-2:]) for m in present])
-        out[series] = received_attention(stacked, valid, causal)
-    return {"rewards": rewards, "attention": out}
+    obs = np.asarray(observations, np.float32)[None]
+    act = np.clip(np.asarray(actions, np.float32), -PT_CLIP_ACTION, PT_CLIP_ACTION)[None]
+    rewards, aux = reward_model.rewards_and_aux(obs, act)
+    return series_from_aux(name, rewards, aux)
 
 
 def _first_success(success, start, stop):

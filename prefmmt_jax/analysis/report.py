@@ -122,7 +122,7 @@ def load_report(path) -> dict:
 
 def _cell(summary: Mapping, key: str) -> str:
     v, sd = summary.get(key), summary.get(f"{key}_std")
-    if v is None:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "n/a"
     if summary.get("n_seeds", 1) > 1 and sd is not None:
         return f"{v:.2f} ± {sd:.2f}"
@@ -132,12 +132,14 @@ def _cell(summary: Mapping, key: str) -> str:
 def report_rows(report: Mapping) -> tuple[list[str], list[list[str]]]:
     """(header, rows) of the per-model table: accuracy and COR against each teacher."""
     teachers = list(report["teachers"])
-    header = ["model", "seeds"] + [f"{t}: {k}" for t in teachers for k in ("acc", "COR")]
+    columns = (("acc", "accuracy"), ("COR", "cor"), ("decisive acc", "decisive_accuracy"))
+    header = ["model", "seeds"] + [f"{t}: {name}" for t in teachers for name, _ in columns]
     rows = []
     for method, entry in report["models"].items():
         summary = entry["summary"]
         n_seeds = next(iter(summary.values()))["n_seeds"] if summary else 0
-        rows.append([method, str(n_seeds)] + [_cell(summary[t], k) for t in teachers for k in ("accuracy", "cor")])
+        rows.append([method, str(n_seeds)] + [_cell(summary[t], key) if t in summary else "–"
+                                              for t in teachers for _, key in columns])
     return header, rows
 
 

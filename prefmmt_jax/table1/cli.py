@@ -6,6 +6,9 @@ paper's protocol.  Data: ``--data_source auto`` uses the real D4RL HDF5 files + 
 when both ``--d4rl_dir`` (or ``D4RL_DATASET_DIR``) and ``--labels_dir`` are given, else the
 project's own generated datasets and labels; MetaWorld rows always use generated data.
 ``--render_only`` rebuilds the tables and plots from the records without training.
+A banner names the preset first (QUICK: a smoke test, not comparable to the paper); at the end the
+reward models' agreement with the teachers (``results/preferences.md``, ``results/analysis/``)
+is printed before the IQL table.
 """
 from __future__ import annotations
 
@@ -90,7 +93,12 @@ def main(argv=None) -> int:
     if args.render_only:
         runner.write_outputs_for(cfg, runner.selected_records(cfg), log=log)
         return 0
+    from prefmmt_jax.table1.render import banner_lines, table_title
     from prefmmt_jax.table1.stages import real_stages
+    banner = {"preset": cfg.preset, "seeds": list(cfg.seeds), "iql_updates": cfg.iql_updates,
+              "reward_epochs": cfg.reward_epochs, "model_preset": cfg.model_preset, "num_query": cfg.num_query,
+              "eval_episodes": {t: cfg.eval_schedule(t).episodes for t in cfg.tasks}}
+    log("\n".join(["#" * 100, table_title(banner), *banner_lines(banner), "#" * 100]))
     t0 = time.time()
     runner.run_table1(cfg, real_stages(), progress=not args.no_progress, log=log)
     log(f"Table 1 ({cfg.preset}) done in {time.time() - t0:.0f} s")

@@ -49,6 +49,8 @@ class Stages:
     oracle_rewards(cfg, data) -> float32 [N]        (task reward, IQL's own normalisation)
     train_iql(cfg, data, rewards [R, N], seeds [R], names [R]) -> list[RunResult] (one program)
     train_cpl(cfg, data, queries, seeds) -> list[RunResult]
+    analyze_rewards(cfg, data, queries, {method: {seed: ckpt_dir}}, log) -> report   (optional: the
+        reward models' agreement with the teachers, ``prefmmt_jax.analysis``; None skips it)
     """
     load_task: Callable
     select_queries: Callable
@@ -58,6 +60,7 @@ class Stages:
     oracle_rewards: Callable
     train_iql: Callable
     train_cpl: Callable
+    analyze_rewards: Callable | None = None
 
 
 def results_path(cfg: Table1Config) -> pathlib.Path:
@@ -147,6 +150,12 @@ def run_task(cfg: Table1Config, stages: Stages, spec: TaskSpec, todo: Sequence[t
         names += [method] * len(mseeds)
         seeds += mseeds
         reward_rows += list(rewards)
+    if stages.analyze_rewards is not None and _process()[0] == 0:
+        ready = {}
+        for method in [m for m in cfg.methods if m in REWARD_MODEL_METHODS]:
+            dirs = {s: checkpoint_dir(cfg, spec.name, method, s) for s in cfg.seeds}
+            ready[method] = {s: d for s, d in dirs.items() if stages.checkpoint_ready(d)}
+        stages.analyze_rewards(cfg, data, queries, ready, log=log)
     oracle_seeds = [s for m, s in todo if m == ORACLE]
     if oracle_seeds:
         oracle = np.asarray(stages.oracle_rewards(cfg, data), dtype=np.float32)
@@ -213,11 +222,6 @@ def selected_records(cfg: Table1Config, store: ResultStore | None = None) -> lis
 
 
 def write_outputs_for(cfg: Table1Config, records, log=print) -> dict:
-    from prefmmt_jax.table1 import plots, render
-    out_dir = pathlib.Path(cfg.results_dir)
-    paths = render.write_tables(records, cfg.tasks, cfg.methods, out_dir)
-    pngs = plots.plot_all(records, cfg.tasks, out_dir)
-    rows = render.build_rows(records, cfg.tasks, cfg.methods)
-    log(render.render_summary(rows, cfg.methods))
-    log("wrote " + ", ".join(str(p) for p in list(paths.values()) + pngs))
-    return {"tables": paths, "plots": pngs}
+    """Tables, plots and the preference-analysis headline (``table1.outputs``)."""
+    from prefmmt_jax.table1 import outputs
+    return outputs.write_outputs(cfg, records, log=log)

@@ -68,6 +68,7 @@ def load_task(cfg: Table1Config, spec: TaskSpec) -> TaskData:
         teacher = GENERATED_TEACHER if GENERATED_TEACHER in teachers else sorted(teachers)[0]
         labels = labels_mod.load_labels(teachers[teacher]["npz"])
         info["teacher"] = teacher
+        info["label_files"] = {name: entry["npz"] for name, entry in teachers.items()}   # every teacher, same pairs
         info.update(hdf5=str(paths["hdf5"]), reference_path=paths.get("references"),
                     reference_source="ours" if paths.get("references") else "d4rl")
     qdata = d4rl.qlearning_dataset(raw, max_episode_steps=spec.horizon)
@@ -329,7 +330,50 @@ def train_cpl(cfg: Table1Config, data: TaskData, queries, seeds: Sequence[int]) 
             for r in range(n_real)]
 
 
+# ----------------------------------------------------------------------------- preference analysis
+def analysis_dir(cfg: Table1Config, task: str) -> pathlib.Path:
+    return pathlib.Path(cfg.results_dir) / "analysis" / task
+
+
+def analyze_rewards(cfg: Table1Config, data: TaskData, queries, ckpt_dirs: dict, log=print) -> dict:
+    """The paper's Fig. 3 and Fig. 4 for the task's reward models (``ckpt_dirs[method][seed]``): their
+    agreement with every teacher of the task on the label pairs no model trained on, into
+    ``<results>/analysis/<task>/``. Generated data: the synthetic and the scripted teacher (same
+    pairs); D4RL: PT's human labels and PT's scripted teacher on the same pairs."""
+    from prefmmt_jax.analysis import agreement, attention, report
+    from prefmmt_jax.data import d4rl
+    from prefmmt_jax.data.labels import load_labels
+    from prefmmt_jax.table1.runner import reward_fingerprint
+    from prefmmt_jax.training import load_reward_model
+
+    models = {m: {int(s): load_reward_model(str(d)) for s, d in by_seed.items()}
+              for m, by_seed in ckpt_dirs.items() if by_seed}
+    if not models:
+        return {}
+    if data.info.get("label_files"):
+        teachers = {name: load_labels(path) for name, path in sorted(data.info["label_files"].items())}
+        teachers = dict(sorted(teachers.items(), key=lambda kv: kv[0] != GENERATED_TEACHER))
+    else:
+        tie = "half" if data.spec.domain == "antmaze" else "segment1"      # PT's label_type per domain
+        teachers = agreement.teachers_for([data.labels], data.dataset, scripted_tie=tie)
+    train_labels, _ = queries
+    pairs, note = report.heldout_pairs(teachers, train_labels)
+    success = None
+    if data.info.get("hdf5"):
+        success = attention.success_flags(d4rl.load_d4rl_hdf5(data.info["hdf5"]), len(data.dataset["rewards"]))
+    seeds = sorted({s for by_seed in models.values() for s in by_seed})
+    title = (f"{data.spec.title}: reward models vs teachers on held-out pairs "
+             f"(preset {cfg.preset}, {len(seeds)} seed{'s' if len(seeds) > 1 else ''})")
+    context = {"task": data.spec.name, "preset": cfg.preset, "source": data.source, "seeds": seeds,
+               "reward_fingerprint": reward_fingerprint(cfg, data.spec.name), "num_query": cfg.num_query,
+               "model_preset": cfg.model_preset, "reward_epochs": cfg.reward_epochs,
+               "data_preset": cfg.data_preset if data.source == "generated" else None}
+    return report.analyze_reward_models(models, data.dataset, pairs, analysis_dir(cfg, data.spec.name),
+                                        title=title, pairs_note=note, attention_length=_query_len(cfg, data),
+                                        success=success, context=context, log=log)
+
+
 def real_stages() -> Stages:
     return Stages(load_task=load_task, select_queries=select_queries, train_reward=train_reward,
                   checkpoint_ready=checkpoint_ready, relabel=relabel, oracle_rewards=oracle_rewards,
-                  train_iql=train_iql, train_cpl=train_cpl)
+                  train_iql=train_iql, train_cpl=train_cpl, analyze_rewards=analyze_rewards)
