@@ -82,18 +82,26 @@ def series_from_aux(name: str, rewards, aux: Mapping, index: int = 0, valid=None
     return {"rewards": rewards, "attention": out}
 
 
-def attention_series(reward_model, observations, actions) -> dict:
+def attention_series(reward_model, observations, actions, pad_to: int | None = None) -> dict:
     """One window [T,O], [T,A] through a ``RewardModel`` (actions clipped as in training) ->
-    ``series_from_aux`` of it."""
+    ``series_from_aux`` of it. ``pad_to``: right-pad shorter windows to this length (masked), so
+    windows of any length share one compiled program; the padding is cut from the result."""
     from prefmmt_jax.data.queries import PT_CLIP_ACTION
     name = reward_model.name
     if name not in ATTENTION_SERIES:
         raise PrefMMTInputError(f"{name} has no attention to show", field="model_type",
                                 expected=" | ".join(ATTENTION_SERIES))
-    obs = np.asarray(observations, np.float32)[None]
-    act = np.clip(np.asarray(actions, np.float32), -PT_CLIP_ACTION, PT_CLIP_ACTION)[None]
-    rewards, aux = reward_model.rewards_and_aux(obs, act)
-    return series_from_aux(name, rewards, aux)
+    obs = np.asarray(observations, np.float32)
+    act = np.clip(np.asarray(actions, np.float32), -PT_CLIP_ACTION, PT_CLIP_ACTION)
+    steps = obs.shape[0]
+    total = max(steps, pad_to or steps)
+    valid = np.arange(total) < steps
+    pad = ((0, total - steps), (0, 0))
+    obs, act = np.pad(obs, pad)[None], np.pad(act, pad)[None]
+    timesteps = np.where(valid, np.arange(1, total + 1), 0)[None].astype(np.int32)
+    rewards, aux = reward_model.rewards_and_aux(obs, act, timesteps, valid[None].astype(np.float32))
+    series = series_from_aux(name, rewards, aux, valid=valid)
+    return {"rewards": series["rewards"][:steps], "attention": {k: v[:steps] for k, v in series["attention"].items()}}
 
 
 def _first_success(success, start, stop):

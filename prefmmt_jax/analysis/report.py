@@ -61,7 +61,7 @@ def heldout_pairs(labels_by_teacher: Mapping[str, PreferenceLabels], train: Pref
 def analyze_reward_models(models: Mapping[str, Mapping[int, object]], dataset, labels_by_teacher, out_dir, *,
                           title: str, band: float = INDECISION_BAND, pairs_note: str = "",
                           attention_length: int | None = None, success=None, context: Mapping | None = None,
-                          log=None) -> dict:
+                          attention_title: str | None = None, log=None) -> dict:
     """``models[method][seed]`` = ``RewardModel``; ``labels_by_teacher`` = the pairs to score (see
     ``heldout_pairs``). Fig. 4 uses each attention model's first seed on ``pick_trajectories``
     windows of ``attention_length`` steps (default: the labels' segment length)."""
@@ -92,10 +92,10 @@ def analyze_reward_models(models: Mapping[str, Mapping[int, object]], dataset, l
         for k, win in enumerate(windows):
             s, e = win["start"], win["stop"]
             series = attention.attention_series(by_seed[seed], dataset["observations"][s:e],
-                                                dataset["actions"][s:e])
+                                                dataset["actions"][s:e], pad_to=length)
             png = out_dir / f"attention_{method}_{k}.png"
             label = f"{win['label']} episode {win['episode']} (return {win['return']:.1f})"
-            figures.plot_attention(series, png, f"{title}\n{method} seed {seed}: {label}",
+            figures.plot_attention(series, png, f"{attention_title or title}\n{method} seed {seed}: {label}",
                                   first_step=win["episode_step"])
             attention_out[method].append(dict(win, seed=seed, png=png.name,
                                               rewards=series["rewards"], attention=series["attention"]))
@@ -105,7 +105,8 @@ def analyze_reward_models(models: Mapping[str, Mapping[int, object]], dataset, l
               "models": {m: {"seeds": per_model[m], "summary": summaries[m]} for m in per_model},
               "attention": attention_out, "figure": fig_path.name, "provenance": provenance()}
     report = _json_safe(report)
-    atomic_write_bytes(out_dir / REPORT_FILE, (json.dumps(report, indent=1, sort_keys=True) + "\n").encode())
+    # insertion order kept: teachers and models stay in the order given
+    atomic_write_bytes(out_dir / REPORT_FILE, (json.dumps(report, indent=1) + "\n").encode())
     if log:
         log(render_report_summary(report))
     return report

@@ -88,7 +88,7 @@ def write_outputs(cfg: Table1Config, records, log=print) -> dict:
     written = []
     if reports:
         pref_path = out_dir / "preferences.md"
-        atomic_write_text(pref_path, render.render_preference_markdown(reports))
+        atomic_write_text(pref_path, render.render_preference_markdown(reports, meta))
         written.append(pref_path)
         log("=" * 100)
         log("Reward models vs teachers on held-out pairs (accuracy, COR; the paper's Fig. 3):")

@@ -353,24 +353,29 @@ def render_summary(rows: list[Row], methods=METHODS, meta: dict | None = None) -
     return "\n".join(lines)
 
 
-def render_preference_markdown(reports: list[dict]) -> str:
+def render_preference_markdown(reports: list[dict], meta: dict | None = None) -> str:
     """The preference-analysis headline: accuracy and COR of every reward model against every teacher,
     one table per task (``prefmmt_jax.analysis.report`` JSON)."""
     from prefmmt_jax.analysis.report import report_rows
-    out = ["# Reward models: agreement with the teachers on held-out pairs (the paper's Fig. 3)", "",
-           "acc: share of pairs whose predicted label (1 first, 0 second, -1 indecision when |P − 0.5| ≤ band) "
-           "equals the teacher's; COR: Pearson correlation of the teacher's and the predicted labels "
-           "(coded 1 / 0.5 / 0 for first / indecision / second; n/a when one side is constant, e.g. a model "
-           "whose P stays inside the band); decisive acc: on the pairs the teacher decided, the share where "
-           "the model scores the teacher's choice higher (the training loop's eval accuracy). The synthetic "
-           "teacher is non-Markovian, the scripted one is PT's sum of task rewards.", ""]
+    preset = f", {(meta or {}).get('preset')} preset" if (meta or {}).get("preset") else ""
+    out = [f"# Reward models: agreement with the teachers on held-out pairs (the paper's Fig. 3{preset})", ""]
+    out += [f"> {line}" for line in banner_lines(meta)] + ([""] if meta else [])
+    out += ["acc: share of pairs whose predicted label (1 first, 0 second, -1 indecision when |P − 0.5| ≤ band) "
+            "equals the teacher's; COR: Pearson correlation of the teacher's and the predicted labels "
+            "(coded 1 / 0.5 / 0 for first / indecision / second; n/a when one side is constant, e.g. a model "
+            "whose P stays inside the band); decisive acc: on the pairs the teacher decided, the share where "
+            "the model scores the teacher's choice higher (the training loop's eval accuracy). The synthetic "
+            "teacher is non-Markovian, the scripted one is PT's sum of task rewards.", ""]
     for rep in reports:
         header, rows = report_rows(rep)
         out += [f"## {rep['title']}", "", f"Pairs: {rep['pairs']}; indecision band ±{rep['indecision_band']}; "
                 f"figure: `{rep['context'].get('figure_path', rep.get('figure'))}`.", "",
                 "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         out += ["| " + " | ".join(r) + " |" for r in rows] + [""]
-    return "\n".join(out)
+    prov = provenance_line(meta)
+    if prov:
+        out.append(f"Made by {prov}")
+    return "\n".join(out) + "\n"
 
 
 def write_tables(records, tasks, methods, out_dir, stem="table1", meta: dict | None = None) -> dict:

@@ -224,6 +224,14 @@ class RunEvaluator:
             self._batch = None
 
 
+def _run_context(cfg: Table1Config, data: TaskData) -> dict:
+    """What every record carries besides its fingerprint: the seeds of the sweep, the evaluation
+    episodes and the provenance (package version, commit, libraries, device, time)."""
+    from prefmmt_jax.provenance import provenance
+    return {"sweep_seeds": list(cfg.seeds), "eval_episodes": cfg.eval_schedule(data.spec.name).episodes,
+            "provenance": provenance()}
+
+
 def _run_keys(seeds, tag):
     return jnp.stack([jax.random.fold_in(jax.random.PRNGKey(int(s)), tag) for s in seeds])
 
@@ -264,7 +272,7 @@ def train_iql(cfg: Table1Config, data: TaskData, rewards: np.ndarray, seeds: Seq
     for r in range(n_real):
         extra = {"final_eval": extras[r][-1], "eval_details": extras[r],
                  "iql_metrics": {k: float(v[r]) for k, v in final_metrics.items()},
-                 "runs_in_program": n_real, "devices": n_dev, "method": names[r]}
+                 "runs_in_program": n_real, "devices": n_dev, "method": names[r], **_run_context(cfg, data)}
         out.append(RunResult(histories[r][-1][1], tuple(histories[r]), extra))
     return out
 
@@ -326,7 +334,7 @@ def train_cpl(cfg: Table1Config, data: TaskData, queries, seeds: Sequence[int]) 
     return [RunResult(histories[r][-1][1], tuple(histories[r]),
                       {"final_eval": extras[r][-1], "eval_details": extras[r],
                        "cpl_metrics": {k: float(v[r]) for k, v in final_metrics.items()},
-                       "runs_in_program": n_real, "devices": par.mesh_size(mesh)})
+                       "runs_in_program": n_real, "devices": par.mesh_size(mesh), **_run_context(cfg, data)})
             for r in range(n_real)]
 
 
@@ -370,7 +378,9 @@ def analyze_rewards(cfg: Table1Config, data: TaskData, queries, ckpt_dirs: dict,
                "data_preset": cfg.data_preset if data.source == "generated" else None}
     return report.analyze_reward_models(models, data.dataset, pairs, analysis_dir(cfg, data.spec.name),
                                         title=title, pairs_note=note, attention_length=_query_len(cfg, data),
-                                        success=success, context=context, log=log)
+                                        success=success, context=context, log=log,
+                                        attention_title=f"{data.spec.title} (preset {cfg.preset}): learned rewards "
+                                                        "and attention (the paper's Fig. 4)")
 
 
 def real_stages() -> Stages:
