@@ -445,11 +445,20 @@ def test_quick_like_run_with_real_components(tmp_path):
                     train_reward=counted("train_reward", base.train_reward),
                     checkpoint_ready=base.checkpoint_ready, relabel=counted("relabel", base.relabel),
                     oracle_rewards=base.oracle_rewards, train_iql=counted("iql", base.train_iql),
-                    train_cpl=counted("cpl", base.train_cpl))
+                    train_cpl=counted("cpl", base.train_cpl),
+                    analyze_rewards=counted("analyze", base.analyze_rewards))
     records = run_table1(cfg, stages, progress=False, log=lambda *_: None)
     assert sorted((r.method, r.seed) for r in records) == sorted(
         (m, s) for m in ("IQL", "MR", "PrefMMT", "CPL") for s in (0, 1))
-    assert calls == {"load": 1, "train_reward": 2, "relabel": 2, "iql": 1, "cpl": 1}
+    assert calls == {"load": 1, "train_reward": 2, "relabel": 2, "iql": 1, "cpl": 1, "analyze": 1}
+    # the analysis: both reward models x 2 seeds against the labels and PT's scripted teacher, on the
+    # 20 pairs outside the training pool; Fig. 4 for PrefMMT
+    rep = json.loads((tmp_path / "results" / "analysis" / "drawer-open" / "preferences.json").read_text())
+    assert list(rep["teachers"]) == ["labels", "scripted"] and rep["teachers"]["labels"]["n_pairs"] == 20
+    assert sorted(rep["models"]) == ["MR", "PrefMMT"] and sorted(rep["models"]["MR"]["seeds"]) == ["0", "1"]
+    assert rep["models"]["PrefMMT"]["summary"]["scripted"]["n_seeds"] == 2 and list(rep["attention"]) == ["PrefMMT"]
+    assert (tmp_path / "results" / "analysis" / "drawer-open" / "attention_PrefMMT_0.png").is_file()
+    assert "pipeline" in (tmp_path / "results" / "preferences.md").read_text()
     for r in records:
         assert [s for s, _ in r.history] == [10, 20]
         assert 0.0 <= r.score <= 100.0 and r.score == r.history[-1][1]
