@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trust_pickle", "--trust-pickle", action="store_true",
                    help="allow reading PT's pickled label files")
     p.add_argument("--query_len", "--query-len", type=int, default=None,
-                   help="segment length of PT label folders (default: from the file names, else 100)")
+                   help="segment length of PT label folders (None: from the file names, else 100)")
     p.add_argument("--pairs", choices=("unseen", "all"), default="unseen",
                    help="unseen: leave out the pairs a run folder's training used")
     p.add_argument("--max_pairs", "--max-pairs", type=int, default=HELDOUT_LIMIT,
@@ -89,6 +89,8 @@ def run(args) -> dict:
     from prefmmt_jax.train_reward import load_label_source
     from prefmmt_jax.training.reward_model import load_reward_model
 
+    if args.max_pairs < 1:
+        raise PrefMMTInputError(f"--max_pairs {args.max_pairs}", field="max_pairs", expected="an integer >= 1")
     raw = load_d4rl_hdf5(args.dataset)
     max_steps = args.max_episode_steps or int(raw.get("attrs", {}).get("max_episode_steps", 1000) or 1000)
     dataset = {k: v for k, v in qlearning_dataset(raw, max_episode_steps=max_steps).items()
