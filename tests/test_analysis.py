@@ -95,7 +95,7 @@ def test_trajectories_best_worst_and_success():
     good, bad = attention.pick_trajectories(data, 10, success)
     assert (good["label"], good["episode"], bad["episode"]) == ("successful", 0, 1)
     assert good["start"] <= 15 < good["stop"] and good["stop"] - good["start"] == 10
-    assert good["episode_step"] == good["start"]
+    assert good["episode_step"] == good["start"] and good["first_success_step"] == 15 and bad["first_success_step"] is None
 
 
 def test_unseen_pairs_leave_out_training_pairs_in_either_order():

@@ -111,7 +111,8 @@ def _first_success(success, start, stop):
 
 def pick_trajectories(dataset: Mapping[str, np.ndarray], length: int, success=None) -> list[dict]:
     """Two windows of at most ``length`` steps: {"label", "episode", "start", "stop" (transition rows),
-    "episode_step" (the window's first step within its episode), "return", "success"}. With ``success`` (per transition, aligned with ``dataset``) and both kinds present: the
+    "episode_step" (the window's first step within its episode), "return", "success",
+    "first_success_step" (within the episode; successful windows only)}. With ``success`` (per transition, aligned with ``dataset``) and both kinds present: the
     successful episode of highest return (its window ends a quarter window after the first success)
     and the failed one of lowest return (its first steps); else the best and worst episode by return
     (their first steps)."""
@@ -137,8 +138,8 @@ def pick_trajectories(dataset: Mapping[str, np.ndarray], length: int, success=No
         start = a if anchor is None else max(a, min(anchor + length // 4 + 1, b) - length)
         stop = min(b, start + length)
         return {"label": label, "episode": int(ep), "start": start, "stop": stop, "episode_step": start - a,
-                "return": float(returns[ep]),
-                "success": None if solved is None else bool(solved[ep])}
+                "return": float(returns[ep]), "success": None if solved is None else bool(solved[ep]),
+                "first_success_step": None if anchor is None else int(anchor - a)}
 
     if solved is not None:
         good = np.flatnonzero(solved)

@@ -80,8 +80,10 @@ def plot_confusions(metrics: Mapping[str, Mapping[str, Mapping]], path, title: s
     return _save(fig, path)
 
 
-def plot_attention(series: Mapping, path, title: str, first_step: int = 0) -> pathlib.Path:
-    """``series`` = ``attention.attention_series`` output; x = step of the trajectory."""
+def plot_attention(series: Mapping, path, title: str, first_step: int = 0,
+                   success_step: int | None = None) -> pathlib.Path:
+    """``series`` = ``attention.attention_series`` output; x = step of the trajectory; a dotted line
+    marks ``success_step`` (the first success) when given."""
     plt = _pyplot()
     rewards = np.asarray(series["rewards"], np.float64)
     steps = first_step + np.arange(rewards.shape[0])
@@ -95,6 +97,9 @@ def plot_attention(series: Mapping, path, title: str, first_step: int = 0) -> pa
         top = np.max(w) if w.size else 0.0
         color, style = _SERIES_STYLE.get(name, (None, "-"))
         ax_w.plot(steps, w / top if top > 0 else w, color=color, ls=style, lw=1.3, label=name)
+    if success_step is not None:
+        for ax in (ax_r, ax_w):
+            ax.axvline(success_step, color="black", ls=":", lw=1.2, label="first success" if ax is ax_w else None)
     ax_w.set_ylim(0, 1.05)
     ax_w.set_ylabel("attention received\n(÷ its max; uniform = same level)")
     ax_w.set_xlabel("time step of the trajectory")

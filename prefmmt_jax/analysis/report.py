@@ -96,7 +96,7 @@ def analyze_reward_models(models: Mapping[str, Mapping[int, object]], dataset, l
             png = out_dir / f"attention_{method}_{k}.png"
             label = f"{win['label']} episode {win['episode']} (return {win['return']:.1f})"
             figures.plot_attention(series, png, f"{attention_title or title}\n{method} seed {seed}: {label}",
-                                  first_step=win["episode_step"])
+                                  first_step=win["episode_step"], success_step=win["first_success_step"])
             attention_out[method].append(dict(win, seed=seed, png=png.name,
                                               rewards=series["rewards"], attention=series["attention"]))
     report = {"title": title, "context": dict(context or {}), "pairs": pairs_note, "indecision_band": band,
