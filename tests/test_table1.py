@@ -169,6 +169,27 @@ def test_runner_analyses_every_trained_reward_model_and_prints_it_first(tmp_path
     assert "| PT | 2 | 0.75 ± 0.05 | 0.50 ± 0.10 | n/a |" in pref
 
 
+def test_output_context_names_the_references_of_each_task(tmp_path):
+    """Generated locomotion rows are normalised with the references measured in our envs (from the
+    data cache), D4RL rows with D4RL's; MetaWorld is a success rate."""
+    from prefmmt_jax.envs.reference_scores import write_our_references
+    from prefmmt_jax.table1 import outputs
+    write_our_references({"hopper": {"random": 10.0, "expert": 210.0, "note": "short SAC run"}},
+                         tmp_path / "cache" / "tiny" / "reference_scores.json")
+    cfg = small_config(tmp_path, tasks=("hopper-medium-replay", "walker2d-medium-expert", "drawer-open"),
+                       data_preset="tiny", cache_dir=str(tmp_path / "cache"))
+    refs = outputs.run_meta(cfg)["references"]
+    assert refs["hopper-medium-replay"]["source"] == "ours" and refs["hopper-medium-replay"]["expert"] == 210.0
+    assert refs["hopper-medium-replay"]["note"] == "short SAC run"
+    assert refs["walker2d-medium-expert"]["source"] == "ours" and refs["walker2d-medium-expert"]["random"] is None
+    assert refs["drawer-open"] == {"metric": "success"}
+    d4rl = outputs.references(cfg.replace(data_source="pt_d4rl", d4rl_dir="/d", labels_dir="/l"))
+    assert d4rl["hopper-medium-replay"]["source"] == "d4rl" and d4rl["hopper-medium-replay"]["expert"] > 3000
+    lines = render.reference_lines({"references": refs})
+    assert lines[0].startswith("hopper-medium-replay: 100 × (return − 10.00) / (210.00 − 10.00)")
+    assert "not found" in lines[1] or "no measured references" in lines[1]
+
+
 def test_iql_speed_knobs_reach_iql_and_only_their_records_rerun(tmp_path, monkeypatch):
     """`iql_compute_dtype` / `iql_adam_moments`: float32 (the default) leaves the fingerprint as it
     was, so earlier records stay valid; bfloat16 enters it (IQL reruns) and reaches IQLConfig."""
