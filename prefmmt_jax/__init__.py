@@ -7,6 +7,7 @@ Sub-packages, one job each:
   compat/       drop-in wrapper and checkpoint export for Preference Transformer pipelines
   envs/         MJX hopper / walker2d / antmaze, batched MetaWorld, evaluation
   rl/           IQL, CPL, SAC and PT-style reward relabelling
+  analysis/     trained reward models against teachers (the paper's Fig. 3) and their attention (Fig. 4)
   generate/     behaviour policies, D4RL-format dataset recipes and preference labels made here
   table1/       Table 1: declarative sweep config, resumable runner, slices, tables and plots
   provenance.py what produced a result: package version, commit, library versions, device, time

@@ -5,9 +5,12 @@
   paper_table1.py  the paper's numbers (mean, std per cell; domain averages)
   runner.py        ``run_table1(cfg, stages)``: per task, all IQL runs in one vmapped program; one
                    record per finished run in ``results/table1.jsonl`` (atomic); resumes after a kill
-  stages.py        the real stages (data, reward training, relabel, IQL, CPL, evaluation)
+  stages.py        the real stages (data, reward training, relabel, IQL, CPL, evaluation, and the
+                   reward models' analysis into ``results/analysis/<task>/``)
   records.py       result records and the JSONL store
-  render.py        ``table1.md/.csv/.tex`` (ours beside the paper, domain averages, best marked)
+  render.py        ``table1.md/.csv/.tex`` (titled with the preset; the paper beside ours on its own data,
+                   apart for generated rows; best marked from 3 seeds), the preference headline
+  outputs.py       what a run writes and prints: ``preferences.md`` first, then the tables and plots
   plots.py         learning curves per task (PNG)
   cli.py           ``python -m prefmmt_jax.table1.cli [--quick] [--seeds] [--tasks] [--methods]``
 
