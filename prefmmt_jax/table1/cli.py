@@ -5,9 +5,10 @@ curves.  ``--quick`` is the small CPU preset (``make reproduce-table1 QUICK=1``)
 paper's protocol.  Data: ``--data_source auto`` uses the real D4RL HDF5 files + PT's human labels
 when both ``--d4rl_dir`` (or ``D4RL_DATASET_DIR``) and ``--labels_dir`` are given, else the
 project's own generated datasets and labels; MetaWorld rows always use generated data.
-``--render_only`` rebuilds the tables and plots from the records without training. The results
-folder also gets ``config.json`` at the start and a ``metrics.csv`` row per evaluation of every
-run (``--logger tensorboard|wandb`` sends them there too).
+``--render_only`` rebuilds the tables and plots from the records without training.
+A banner names the preset first (QUICK: a smoke test, not comparable to the paper); at the end the
+reward models' agreement with the teachers (``results/preferences.md``, ``results/analysis/``)
+is printed before the IQL table.
 """
 from __future__ import annotations
 
@@ -114,8 +115,12 @@ def run(args) -> int:
     if args.render_only:
         runner.write_outputs_for(cfg, runner.selected_records(cfg), log=log)
         return 0
+    from prefmmt_jax.table1.render import banner_lines, table_title
     from prefmmt_jax.table1.stages import real_stages
-    from prefmmt_jax.tracking import RunTracker
+    banner = {"preset": cfg.preset, "seeds": list(cfg.seeds), "iql_updates": cfg.iql_updates,
+              "reward_epochs": cfg.reward_epochs, "model_preset": cfg.model_preset, "num_query": cfg.num_query,
+              "eval_episodes": {t: cfg.eval_schedule(t).episodes for t in cfg.tasks}}
+    log("\n".join(["#" * 100, table_title(banner), *banner_lines(banner), "#" * 100]))
     t0 = time.time()
     with RunTracker(cfg.results_dir, {"table1": cfg.to_dict()}, backend=args.logger, columns=METRIC_COLUMNS,
                     project=args.wandb_project, name=f"table1-{cfg.preset}", enabled=is_main_process()) as tracker:

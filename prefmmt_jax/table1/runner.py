@@ -49,7 +49,8 @@ class Stages:
     oracle_rewards(cfg, data) -> float32 [N]        (task reward, IQL's own normalisation)
     train_iql(cfg, data, rewards [R, N], seeds [R], names [R]) -> list[RunResult] (one program)
     train_cpl(cfg, data, queries, seeds) -> list[RunResult]
-    reward_info(ckpt_dir) -> dict                  (held-out agreement etc. for the record; optional)
+    analyze_rewards(cfg, data, queries, {method: {seed: ckpt_dir}}, log) -> report   (optional: the
+        reward models' agreement with the teachers, ``prefmmt_jax.analysis``; None skips it)
     """
     load_task: Callable
     select_queries: Callable
@@ -59,7 +60,7 @@ class Stages:
     oracle_rewards: Callable
     train_iql: Callable
     train_cpl: Callable
-    reward_info: Callable = lambda ckpt_dir: {}
+    analyze_rewards: Callable | None = None
 
 
 def results_path(cfg: Table1Config) -> pathlib.Path:
@@ -174,6 +175,12 @@ def run_task(cfg: Table1Config, stages: Stages, spec: TaskSpec, todo: Sequence[t
         names += [method] * len(mseeds)
         seeds += mseeds
         reward_rows += list(rewards)
+    if stages.analyze_rewards is not None and _process()[0] == 0:
+        ready = {}
+        for method in [m for m in cfg.methods if m in REWARD_MODEL_METHODS]:
+            dirs = {s: checkpoint_dir(cfg, spec.name, method, s, data.info.get("data_hash")) for s in cfg.seeds}
+            ready[method] = {s: d for s, d in dirs.items() if stages.checkpoint_ready(d)}
+        stages.analyze_rewards(cfg, data, queries, ready, log=log)
     oracle_seeds = [s for m, s in todo if m == ORACLE]
     if oracle_seeds:
         oracle = np.asarray(stages.oracle_rewards(cfg, data), dtype=np.float32)
@@ -240,18 +247,14 @@ def selected_records(cfg: Table1Config, store: ResultStore | None = None) -> lis
 
 
 def write_outputs_for(cfg: Table1Config, records, log=print) -> dict:
-    from prefmmt_jax.table1 import plots, render
-    out_dir = pathlib.Path(cfg.results_dir)
-    paths = render.write_tables(records, cfg.tasks, cfg.methods, out_dir)
-    pngs = plots.plot_all(records, cfg.tasks, out_dir)
-    rows = render.build_rows(records, cfg.tasks, cfg.methods)
-    log(render.render_summary(rows, cfg.methods))
-    out = {"tables": paths, "plots": pngs}
-    if cfg.preset == "full":     # the paper protocol: every task's measured cells, beside the paper
+    """Tables, plots and the preference-analysis headline (``table1.outputs``); under the paper's
+    protocol (preset full) also ``measured.md`` / ``.json`` of every task's current records."""
+    from prefmmt_jax.table1 import outputs
+    out = outputs.write_outputs(cfg, records, log=log)
+    if cfg.preset == "full":
         from prefmmt_jax.table1 import measured
         current = [r for r in ResultStore(results_path(cfg)).read()
                    if r.preset == cfg.preset and r.fingerprint == json.loads(json.dumps(cfg.fingerprint(r.task)))]
-        out["measured"] = measured.write_measured(current, out_dir)
-        paths = {**paths, **{f"measured_{k}": v for k, v in out["measured"].items()}}
-    log("wrote " + ", ".join(str(p) for p in list(paths.values()) + pngs))
+        out["measured"] = measured.write_measured(current, cfg.results_dir)
+        log("wrote " + ", ".join(str(p) for p in out["measured"].values()))
     return out

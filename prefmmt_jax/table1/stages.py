@@ -65,6 +65,7 @@ def load_task(cfg: Table1Config, spec: TaskSpec) -> TaskData:
         info["teacher"] = teacher
         # every teacher's labels of the same pairs: held-out agreement is reported against each
         info["teacher_labels"] = {t: labels_mod.load_labels(v["npz"]) for t, v in sorted(teachers.items())}
+        info["label_files"] = {name: entry["npz"] for name, entry in teachers.items()}   # every teacher, same pairs
         info.update(hdf5=str(paths["hdf5"]), reference_path=paths.get("references"),
                     reference_source="ours" if paths.get("references") else "d4rl")
     info["data_hash"] = content_hash.task_data_digest(raw, info.get("teacher_labels", {source: labels}))
@@ -268,6 +269,12 @@ class RunEvaluator:
             self._batch = None
 
 
+def _run_context(cfg: Table1Config, data: TaskData) -> dict:
+    """What every record carries besides its fingerprint and provenance: the seeds of the sweep and
+    the evaluation episodes."""
+    return {"sweep_seeds": list(cfg.seeds), "eval_episodes": cfg.eval_schedule(data.spec.name).episodes}
+
+
 def _run_keys(seeds, tag):
     return jnp.stack([jax.random.fold_in(jax.random.PRNGKey(int(s)), tag) for s in seeds])
 
@@ -309,7 +316,8 @@ def train_iql(cfg: Table1Config, data: TaskData, rewards: np.ndarray, seeds: Seq
     for r in range(n_real):
         extra = {"final_eval": extras[r][-1], "eval_details": extras[r],
                  "iql_metrics": {k: float(v[r]) for k, v in final_metrics.items()},
-                 "runs_in_program": n_real, "devices": n_dev, "method": names[r], "program_seconds": seconds}
+                 "runs_in_program": n_real, "devices": n_dev, "method": names[r], "program_seconds": seconds,
+                 **_run_context(cfg, data)}
         out.append(RunResult(histories[r][-1][1], tuple(histories[r]), extra))
     return out
 
@@ -386,8 +394,54 @@ def train_cpl(cfg: Table1Config, data: TaskData, queries, seeds: Sequence[int], 
     return [RunResult(histories[r][-1][1], tuple(histories[r]),
                       {"final_eval": extras[r][-1], "eval_details": extras[r],
                        "cpl_metrics": {k: float(v[r]) for k, v in final_metrics.items()},
-                       "runs_in_program": n_real, "devices": par.mesh_size(mesh), "program_seconds": seconds})
+                       "runs_in_program": n_real, "devices": par.mesh_size(mesh), "program_seconds": seconds,
+                       **_run_context(cfg, data)})
             for r in range(n_real)]
+
+
+# ----------------------------------------------------------------------------- preference analysis
+def analysis_dir(cfg: Table1Config, task: str) -> pathlib.Path:
+    return pathlib.Path(cfg.results_dir) / "analysis" / task
+
+
+def analyze_rewards(cfg: Table1Config, data: TaskData, queries, ckpt_dirs: dict, log=print) -> dict:
+    """The paper's Fig. 3 and Fig. 4 for the task's reward models (``ckpt_dirs[method][seed]``): their
+    agreement with every teacher of the task on the label pairs no model trained on, into
+    ``<results>/analysis/<task>/``. Generated data: the synthetic and the scripted teacher (same
+    pairs); D4RL: PT's human labels and PT's scripted teacher on the same pairs."""
+    from prefmmt_jax.analysis import agreement, attention, report
+    from prefmmt_jax.data import d4rl
+    from prefmmt_jax.data.labels import load_labels
+    from prefmmt_jax.table1.runner import reward_fingerprint
+    from prefmmt_jax.training import load_reward_model
+
+    models = {m: {int(s): load_reward_model(str(d)) for s, d in by_seed.items()}
+              for m, by_seed in ckpt_dirs.items() if by_seed}
+    if not models:
+        return {}
+    if data.info.get("label_files"):
+        teachers = {name: load_labels(path) for name, path in sorted(data.info["label_files"].items())}
+        teachers = dict(sorted(teachers.items(), key=lambda kv: kv[0] != GENERATED_TEACHER))
+    else:
+        tie = "half" if data.spec.domain == "antmaze" else "segment1"      # PT's label_type per domain
+        teachers = agreement.teachers_for([data.labels], data.dataset, scripted_tie=tie)
+    train_labels, _ = queries
+    pairs, note = report.heldout_pairs(teachers, train_labels)
+    success = None
+    if data.info.get("hdf5"):
+        success = attention.success_flags(d4rl.load_d4rl_hdf5(data.info["hdf5"]), len(data.dataset["rewards"]))
+    seeds = sorted({s for by_seed in models.values() for s in by_seed})
+    title = (f"{data.spec.title}: reward models vs teachers on held-out pairs "
+             f"(preset {cfg.preset}, {len(seeds)} seed{'s' if len(seeds) > 1 else ''})")
+    context = {"task": data.spec.name, "preset": cfg.preset, "source": data.source, "seeds": seeds,
+               "reward_fingerprint": reward_fingerprint(cfg, data.spec.name), "data_hash": data.info.get("data_hash"), "num_query": cfg.num_query,
+               "model_preset": cfg.model_preset, "reward_epochs": cfg.reward_epochs,
+               "data_preset": cfg.data_preset if data.source == "generated" else None}
+    return report.analyze_reward_models(models, data.dataset, pairs, analysis_dir(cfg, data.spec.name),
+                                        title=title, pairs_note=note, attention_length=_query_len(cfg, data),
+                                        success=success, context=context, log=log,
+                                        attention_title=f"{data.spec.title} (preset {cfg.preset}): learned rewards "
+                                                        "and attention (the paper's Fig. 4)")
 
 
 def real_stages(on_eval=None) -> Stages:
@@ -395,4 +449,5 @@ def real_stages(on_eval=None) -> Stages:
     return Stages(load_task=load_task, select_queries=select_queries, train_reward=train_reward,
                   checkpoint_ready=checkpoint_ready, relabel=relabel, oracle_rewards=oracle_rewards,
                   train_iql=functools.partial(train_iql, on_eval=on_eval),
-                  train_cpl=functools.partial(train_cpl, on_eval=on_eval), reward_info=reward_info)
+                  train_cpl=functools.partial(train_cpl, on_eval=on_eval), reward_info=reward_info,
+                  analyze_rewards=analyze_rewards)
