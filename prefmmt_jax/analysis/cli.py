@@ -63,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _training_pairs(run_dir: str, trust_pickle: bool):
     """The labels a prefmmt-train-reward run trained on, rebuilt from its metrics.json; None if unknown."""
     from prefmmt_jax.data.labels import select_queries
-    from prefmmt_jax.train_reward import load_label_source
+    from prefmmt_jax.data.sources import load_label_source
     path = os.path.join(run_dir, "metrics.json")
     if not os.path.isfile(path):
         return None
@@ -86,7 +86,7 @@ def run(args) -> dict:
     from prefmmt_jax.analysis import agreement, attention, report
     from prefmmt_jax.data import load_d4rl_hdf5, qlearning_dataset
     from prefmmt_jax.data.labels import PreferenceLabels
-    from prefmmt_jax.train_reward import load_label_source
+    from prefmmt_jax.data.sources import load_label_source
     from prefmmt_jax.training.reward_model import load_reward_model
 
     if args.max_pairs < 1:

@@ -49,6 +49,7 @@ class Stages:
     oracle_rewards(cfg, data) -> float32 [N]        (task reward, IQL's own normalisation)
     train_iql(cfg, data, rewards [R, N], seeds [R], names [R]) -> list[RunResult] (one program)
     train_cpl(cfg, data, queries, seeds) -> list[RunResult]
+    reward_info(ckpt_dir) -> dict                  (held-out agreement etc. for the record; optional)
     analyze_rewards(cfg, data, queries, {method: {seed: ckpt_dir}}, log) -> report   (optional: the
         reward models' agreement with the teachers, ``prefmmt_jax.analysis``; None skips it)
     """
@@ -60,6 +61,7 @@ class Stages:
     oracle_rewards: Callable
     train_iql: Callable
     train_cpl: Callable
+    reward_info: Callable = lambda ckpt_dir: {}
     analyze_rewards: Callable | None = None
 
 
