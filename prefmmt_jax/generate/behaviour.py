@@ -86,6 +86,7 @@ def export_bundle(task: str, root: str, out_folder, obs_dim: int, act_dim: int) 
     meta = {"obs_dim": int(obs_dim), "act_dim": int(act_dim), "hidden_dims": list(hidden),
             "medium_index": summary["medium_index"], "expert_index": summary["expert_index"],
             "expert_rule": summary["expert_rule"], "sac_config": summary["sac_config"],
+            "planned_transitions": summary.get("planned_transitions"),
             "checkpoints": [{k: c[k] for k in ("index", "env_steps", "transitions", "updates",
                                                 "eval_return", "train_seconds")}
                             for c in summary["checkpoints"]]}
@@ -329,6 +330,9 @@ def main(argv=None) -> int:
     t.add_argument("--out", default=str(BUNDLE_DIR), help="where the bundle goes")
     t.add_argument("--preset", default="full")
     t.add_argument("--mjx_impl", "--mjx-impl", default="jax", choices=locomotion.MJX_IMPLS)
+    t.add_argument("--max_seconds", type=float, default=None,
+                   help="end SAC at the first checkpoint after this much training time (the bundle "
+                        "records how far it ran; rerun without it to resume to the preset's length)")
     args = p.parse_args(argv)
     try:
         preset = get_preset(args.preset)
@@ -336,7 +340,8 @@ def main(argv=None) -> int:
         env = locomotion._env(args.task, lp, None, locomotion.build_solver(lp, args.mjx_impl))
         h = locomotion.sac_recipe_hash(args.task, lp, args.preset, preset.seed, args.mjx_impl)
         resume = os.path.join(locomotion.sac_dir(args.root, args.task), f"resume_{h[:16]}.npz")
-        locomotion.train_behaviour_sac(args.task, lp, args.root, preset.seed, env, True, resume)
+        stop = None if args.max_seconds is None else (lambda rec: rec.train_seconds >= args.max_seconds)
+        locomotion.train_behaviour_sac(args.task, lp, args.root, preset.seed, env, True, resume, stop)
         out = export_bundle(args.task, args.root, args.out, env.observation_size, env.action_size)
     except PrefMMTInputError as err:
         print(f"error: {err}", file=sys.stderr)

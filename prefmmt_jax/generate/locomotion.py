@@ -189,9 +189,11 @@ def sac_recipe_hash(task: str, preset: LocomotionPreset, preset_name: str, seed:
 
 
 def train_behaviour_sac(task: str, preset: LocomotionPreset, root: str, seed: int, env,
-                        progress: bool = True, resume_path: Optional[str] = None):
+                        progress: bool = True, resume_path: Optional[str] = None,
+                        stop_when: Optional[Callable] = None):
     """SAC of one task, checkpointed and evaluated into ``sac_dir(root, task)``; writes
-    ``checkpoints.json`` (every checkpoint's eval return, the medium and expert picks).
+    ``checkpoints.json`` (every checkpoint's eval return, the medium and expert picks among the
+    checkpoints made; ``stop_when(record)`` may end the run early, see ``sac.train_sac``).
     Returns ``(final state, summary dict)``."""
     cfg = dataclasses.replace(preset.sac, episode_length=preset.episode_length)
     if cfg.buffer_rows < preset.n_chunks * cfg.steps_per_chunk:
@@ -210,13 +212,14 @@ def train_behaviour_sac(task: str, preset: LocomotionPreset, root: str, seed: in
     state, records, history = sac.train_sac(
         env, cfg, preset.sac_hparams, sac_key, preset.n_chunks, preset.checkpoint_every,
         checkpoint_dir=ckdir, evaluate=evaluate, progress=progress, desc=f"SAC {task}",
-        env_state=start, resume_path=resume_path)
+        env_state=start, resume_path=resume_path, stop_when=stop_when)
     expert = choose_expert(records, preset.expert_checkpoint)
     medium = choose_medium(records, preset.medium_fraction, expert)
     summary = {"task": task, "checkpoints": [dataclasses.asdict(r) for r in records],
                "medium_index": medium.index, "expert_index": expert.index,
                "expert_rule": preset.expert_checkpoint,
-               "sac_config": cfg.to_dict(), "final_metrics": history[-1]}
+               "sac_config": cfg.to_dict(), "final_metrics": history[-1],
+               "planned_transitions": preset.n_chunks * cfg.steps_per_chunk * cfg.n_envs}
     for r in summary["checkpoints"]:
         r["path"] = os.path.relpath(r["path"], root) if r["path"] else None
     atomic_write_bytes(os.path.join(ckdir, "checkpoints.json"), json.dumps(summary, indent=1).encode())
