@@ -7,10 +7,21 @@ METHODS ?=
 PRESET ?= tiny
 PT_LABELS_URL ?= https://github.com/csmile-1006/PreferenceTransformer/archive/f71647bb075c8287e2f26aded78aa8f1ac176eb5.tar.gz
 
-.PHONY: install test reproduce-table1 datasets datasets-tiny fetch-labels bench bench-quick
+.PHONY: install install-test system-packages test reproduce-table1 datasets datasets-tiny fetch-labels bench bench-quick
 
 install:
 	$(PYTHON) -m pip install -c constraints/cpu.txt -e ".[test,envs,minari,tracking]"
+
+# Everything the whole test suite needs: Debian's EGL (headless MuJoCo rendering) and chromium +
+# chromedriver (the labelling tool's browser test) when run as root with apt, then the Python extras.
+system-packages:
+	@if command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = 0 ]; then \
+	  apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends \
+	    libegl1 libegl-mesa0 libgl1-mesa-dri chromium chromium-driver; \
+	else echo "not root with apt-get: install libegl1 libegl-mesa0 libgl1-mesa-dri chromium chromium-driver yourself"; fi
+
+install-test: system-packages
+	$(PYTHON) -m pip install -c constraints/cpu.txt -e ".[test,envs,minari,tracking,label-test]"
 
 test:
 	$(PYTHON) -m pytest -q tests
@@ -32,7 +43,7 @@ fetch-labels:
 	$(PYTHON) -m prefmmt_jax.labels_fetch --url $(PT_LABELS_URL) --out human_labels/pt
 
 # GPU benchmarks (run on a GPU machine; numbers go to BENCHMARKS.md with card, command and date).
-BENCHES = bench_reward_training bench_iql bench_mjx_envs bench_antmaze bench_sac bench_datasets bench_sharding
+BENCHES = bench_reward_training bench_iql bench_mjx_envs bench_antmaze bench_sac bench_datasets bench_sharding bench_row_cost
 bench:
 	for b in $(BENCHES); do $(PYTHON) experiments/$$b.py || exit 1; done
 
