@@ -553,3 +553,41 @@ def test_old_package_name_is_a_deprecated_alias():
     with pytest.warns(DeprecationWarning, match="prefmmt_jax.table1"):
         old = importlib.import_module("prefmmt_jax.experiments.config")
     assert old is tcfg
+
+
+def test_a_metaworld_row_trains_on_labels_of_ones_own(tmp_path, monkeypatch):
+    """--labels_dir with <task>.npz (e.g. prefmmt-label export) replaces a generated row's teacher;
+    PT's scripted teacher of the same pairs is kept for the agreement report."""
+    from prefmmt_jax.data.d4rl import write_d4rl_hdf5
+    from prefmmt_jax.data.labels import PreferenceLabels, load_labels, save_labels
+    from prefmmt_jax.generate import api
+    from prefmmt_jax.table1 import stages as real
+
+    rng = np.random.default_rng(0)
+    n, ep = 400, 100
+    timeouts = np.zeros(n, bool)
+    timeouts[ep - 1::ep] = True
+    raw = {"observations": rng.normal(size=(n, 39)).astype(np.float32),
+           "actions": rng.uniform(-1, 1, (n, 4)).astype(np.float32), "rewards": rng.uniform(size=n).astype(np.float32),
+           "terminals": np.zeros(n, bool), "timeouts": timeouts}
+    write_d4rl_hdf5(tmp_path / "button-press.hdf5", raw)
+    gen = PreferenceLabels(np.arange(0, 40, 4), np.arange(200, 240, 4), np.eye(2, dtype=np.float32)[np.zeros(10, int)],
+                           query_len=50)
+    save_labels(tmp_path / "synthetic.npz", gen)
+    monkeypatch.setattr(api, "ensure_task_data", lambda *a, **k: {
+        "hdf5": str(tmp_path / "button-press.hdf5"), "references": None,
+        "labels": {"synthetic": {"npz": str(tmp_path / "synthetic.npz")}}})
+    cfg = tcfg.preset_config("quick", tasks=("button-press",), results_dir=str(tmp_path / "r"))
+    assert real.load_task(cfg, tcfg.task_spec("button-press")).info["teacher"] == "synthetic"
+    own = PreferenceLabels(np.arange(10, 30, 2), np.arange(250, 270, 2), np.eye(2, dtype=np.float32)[np.ones(10, int)],
+                           query_len=50)
+    (tmp_path / "mine").mkdir()
+    save_labels(tmp_path / "mine" / "button-press.npz", own)
+    data = real.load_task(cfg.replace(labels_dir=str(tmp_path / "mine")), tcfg.task_spec("button-press"))
+    assert data.info["teacher"] == "labels_dir" and np.array_equal(data.labels.indices_1, own.indices_1)
+    assert np.array_equal(data.labels.labels, own.labels)
+    scripted = data.info["teacher_labels"]["scripted"]
+    assert np.array_equal(scripted.indices_2, own.indices_2) and scripted.labels.shape == (10, 2)
+    # the data hash covers the labels trained on
+    other = real.load_task(cfg, tcfg.task_spec("button-press"))
+    assert other.info["data_hash"] != data.info["data_hash"]

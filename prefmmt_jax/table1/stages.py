@@ -68,6 +68,16 @@ def load_task(cfg: Table1Config, spec: TaskSpec) -> TaskData:
         info["label_files"] = {name: entry["npz"] for name, entry in teachers.items()}   # every teacher, same pairs
         info.update(hdf5=str(paths["hdf5"]), reference_path=paths.get("references"),
                     reference_source="ours" if paths.get("references") else "d4rl")
+        own = _own_labels(cfg, spec)
+        if own is not None:        # labels of one's own (e.g. prefmmt-label export) for a generated row
+            from prefmmt_jax.data.teacher import scripted_labels
+            qd = d4rl.qlearning_dataset(raw, max_episode_steps=spec.horizon)
+            scripted = labels_mod.PreferenceLabels(own.indices_1, own.indices_2,
+                                                   scripted_labels(qd["rewards"], own.indices_1, own.indices_2,
+                                                                   own.query_len), query_len=own.query_len)
+            labels, info["teacher"] = own, "labels_dir"
+            info["teacher_labels"] = {"labels_dir": own, "scripted": scripted}
+            info.pop("label_files")
     info["data_hash"] = content_hash.task_data_digest(raw, info.get("teacher_labels", {source: labels}))
     qdata = d4rl.qlearning_dataset(raw, max_episode_steps=spec.horizon)
     qdata = {k: v for k, v in qdata.items() if isinstance(v, np.ndarray)}
@@ -75,6 +85,20 @@ def load_task(cfg: Table1Config, spec: TaskSpec) -> TaskData:
     info["stage_seconds"] = {"data": round(time.perf_counter() - t0, 2)}
     return TaskData(spec, source, qdata, labels, int(qdata["observations"].shape[-1]),
                     int(qdata["actions"].shape[-1]), info)
+
+
+def _own_labels(cfg: Table1Config, spec: TaskSpec):
+    """The labels under ``cfg.labels_dir`` named by a generated-only row (MetaWorld), or None: then the
+    row keeps its generated teacher's labels (a labels folder of D4RL tasks has none for it)."""
+    from prefmmt_jax.data import sources
+    from prefmmt_jax.generate.presets import METAWORLD_QUERY_LEN
+    if not cfg.labels_dir or spec.has_pt_labels:
+        return None
+    try:
+        path = sources.find_labels(cfg.labels_dir, spec.name)
+    except PrefMMTInputError:
+        return None
+    return sources.load_label_source(path, trust_pickle=cfg.trust_pickle, query_len=METAWORLD_QUERY_LEN)
 
 
 def select_queries(cfg: Table1Config, data: TaskData):
