@@ -24,7 +24,7 @@ install-test: system-packages
 	$(PYTHON) -m pip install -c constraints/cpu.txt -e ".[test,envs,minari,tracking,label-test]"
 
 test:
-	$(PYTHON) -m pytest -q tests
+	$(PYTHON) -m pytest -q -n 2 tests
 
 # Table 1 of the paper. QUICK=1: the small CPU preset on the embedded default data.
 reproduce-table1:
