@@ -117,6 +117,7 @@ def run(args) -> int:
         return 0
     from prefmmt_jax.table1.render import banner_lines, table_title
     from prefmmt_jax.table1.stages import real_stages
+    from prefmmt_jax.tracking import RunTracker
     banner = {"preset": cfg.preset, "seeds": list(cfg.seeds), "iql_updates": cfg.iql_updates,
               "reward_epochs": cfg.reward_epochs, "model_preset": cfg.model_preset, "num_query": cfg.num_query,
               "eval_episodes": {t: cfg.eval_schedule(t).episodes for t in cfg.tasks}}
