@@ -591,3 +591,19 @@ def test_a_metaworld_row_trains_on_labels_of_ones_own(tmp_path, monkeypatch):
     # the data hash covers the labels trained on
     other = real.load_task(cfg, tcfg.task_spec("button-press"))
     assert other.info["data_hash"] != data.info["data_hash"]
+
+
+def test_the_cli_runs_a_slice_end_to_end_and_renders_the_measured_page(tmp_path, monkeypatch):
+    """`prefmmt-table1` as a user runs a slice (stages swapped for small ones): rc 0, records with
+    provenance, and the paper-protocol page written from them."""
+    from prefmmt_jax.table1 import cli, stages as real
+    fake, _, _ = counting_stages()
+    monkeypatch.setattr(real, "real_stages", lambda on_eval=None: fake)
+    out = tmp_path / "pp"
+    rc = cli.main(["--tasks", "hopper-medium-replay", "--methods", "IQL,MR", "--seeds", "0,1",
+                   "--results_dir", str(out), "--no_progress", "--no_compile_cache"])
+    assert rc == 0
+    recs = [json.loads(line) for line in (out / "table1.jsonl").read_text().splitlines()]
+    assert sorted((r["method"], r["seed"]) for r in recs) == [("IQL", 0), ("IQL", 1), ("MR", 0), ("MR", 1)]
+    assert all(r["preset"] == "full" and r["provenance"]["package_version"] for r in recs)
+    assert "4 of 480" in (out / "measured.md").read_text()
