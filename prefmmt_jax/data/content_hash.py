@@ -5,6 +5,7 @@ datasets with the same hash are the same numbers, whatever file they came from."
 from __future__ import annotations
 
 import hashlib
+import os
 from typing import Mapping
 
 import numpy as np
@@ -39,3 +40,12 @@ def task_data_digest(raw: Mapping[str, object], labels_by_teacher: Mapping[str, 
     return array_digest({"dataset": {k: v for k, v in raw.items() if isinstance(v, np.ndarray)},
                          "labels": {t: {"digest": np.frombuffer(labels_digest(lab).encode(), np.uint8)}
                                     for t, lab in labels_by_teacher.items()}})
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """sha256 of a file's bytes (build manifests, label folders, behaviour-policy bundles)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

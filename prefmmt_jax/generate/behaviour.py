@@ -32,6 +32,7 @@ import numpy as np
 from flax import traverse_util
 
 from prefmmt_jax.data.atomic import atomic_write_bytes
+from prefmmt_jax.data.content_hash import file_sha256
 from prefmmt_jax.data.d4rl import load_d4rl_hdf5, write_d4rl_hdf5
 from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.generate import locomotion
@@ -63,14 +64,6 @@ def bundle_paths(task: str, folder=None) -> tuple[pathlib.Path, pathlib.Path]:
     folder = pathlib.Path(folder) if folder is not None else BUNDLE_DIR
     return folder / f"{task}.npz", folder / f"{task}.json"
 
-
-def _sha256(path) -> str:
-    import hashlib
-    h = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def export_bundle(task: str, root: str, out_folder, obs_dim: int, act_dim: int) -> tuple[str, str]:
@@ -139,7 +132,7 @@ def load_bundle(task: str, folder=None) -> Bundle:
                                             field=key, expected=f"shape {np.shape(leaf)}")
                 flat[path] = jnp.asarray(z[key])
             actors[int(i)] = traverse_util.unflatten_dict(flat, sep="/")
-    return Bundle(task, meta, actors, _sha256(npz_path))
+    return Bundle(task, meta, actors, file_sha256(npz_path))
 
 
 # ----------------------------------------------------------------------------- rollouts

@@ -14,25 +14,18 @@ keep each other's entries.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import time
 from typing import Any, Callable, Dict, Iterable, List, Optional
 
+from prefmmt_jax.data.content_hash import file_sha256
 from prefmmt_jax.data.atomic import atomic_write_bytes
 from prefmmt_jax.data.lock import file_lock
 from prefmmt_jax.errors import PrefMMTInputError
 
 MANIFEST_NAME = "manifest.json"
 
-
-def file_sha256(path: str) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 class Manifest:

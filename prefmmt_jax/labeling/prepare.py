@@ -20,7 +20,6 @@ existing folder are refused (its answers belong to its pairs).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import warnings
@@ -28,6 +27,7 @@ from typing import Dict, Mapping, Optional, Tuple
 
 import numpy as np
 
+from prefmmt_jax.data.content_hash import file_sha256
 from prefmmt_jax.data.atomic import atomic_write_bytes
 from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.labeling.render import CLIP_SUFFIX, RenderSpec, check_state_width, render_clips
@@ -101,13 +101,6 @@ def model_xml(domain: str, base: str) -> str:
     from prefmmt_jax.envs.locomotion import CONFIGS, gymnasium_asset
     return gymnasium_asset(CONFIGS[base].xml_file)
 
-
-def file_sha256(path: str) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for chunk in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def read_manifest(folder: str) -> dict:
