@@ -103,3 +103,26 @@ def test_bundle_of_other_shapes_is_refused(tmp_path):
         behaviour.load_bundle("hopper", tmp_path)
     with pytest.raises(PrefMMTInputError, match="bundle not found"):
         behaviour.load_bundle("walker2d", tmp_path)
+
+
+def test_bundles_live_per_preset_inside_the_package_data(capsys):
+    """A rebuilding preset reads ``behaviour_policies/<preset>/``, the folder setup.cfg ships; the
+    CLI trains bundles only for rebuilding presets."""
+    import configparser
+    import fnmatch
+    import pathlib
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    cfg = configparser.ConfigParser()
+    cfg.read(root / "setup.cfg")
+    globs = [g.strip() for g in cfg["options.package_data"]["prefmmt_jax.generate"].split(",")]
+    package = root / "prefmmt_jax" / "generate"
+    for name in ("paper", "test-rebuild"):
+        npz, meta = behaviour.bundle_paths("hopper", behaviour.preset_bundle_folder(name))
+        for path in (npz, meta):
+            rel = path.relative_to(package).as_posix()
+            assert rel.startswith(f"behaviour_policies/{name}/")
+            assert any(fnmatch.fnmatch(rel, g) for g in globs), rel
+    with pytest.raises(SystemExit) as stop:
+        behaviour.main(["train", "--task", "hopper", "--root", "unused", "--preset", "full"])
+    assert stop.value.code == 2 and "paper" in capsys.readouterr().err

@@ -163,3 +163,52 @@ def test_mjx_rollout_stops_once_every_episode_ended():
         np.testing.assert_allclose(np.asarray(v_ret[r]), np.asarray(one_ret), rtol=1e-6)
         np.testing.assert_array_equal(np.asarray(v_len[r]), np.asarray(one_len))
     assert int(np.max(v_steps)) == int(np.max(v_len)) and int(np.max(v_len)) <= 12
+
+
+def test_table1_programs_of_one_task_share_one_compiled_rollout():
+    """IQL's evaluation (7 runs, dropout 0) and CPL's (1 run, dropout 0.25) of one task compile
+    one MJX rollout: both pad to EVAL_RUN_BUCKET runs and evaluate tanh(mu(s)) of the same layers;
+    the padded runs change no score. Other layers compile anew."""
+    import types
+
+    import jax
+    from test_sac import PointMass
+
+    from prefmmt_jax.envs import evaluation, registry
+    from prefmmt_jax.rl.networks import NormalTanhPolicy
+    from prefmmt_jax.table1 import stages
+
+    registry.register("pointmass-eval-bucket", lambda: PointMass(), overwrite=True)
+
+    class ReturnsEvaluator(stages.RunEvaluator):
+        def _score(self, returns, success):
+            return float(np.mean(returns))
+
+    cfg = types.SimpleNamespace(eval_max_steps=None)
+    data = types.SimpleNamespace(spec=types.SimpleNamespace(name="pointmass-eval-bucket"), info={})
+    iql_actor = NormalTanhPolicy(hidden_dims=(8,), action_dim=1, dropout=0.0)
+    cpl_actor = NormalTanhPolicy(hidden_dims=(8,), action_dim=1, dropout=0.25)
+
+    def stacked(n, seed):
+        return jax.vmap(lambda k: iql_actor.init(k, np.zeros((1, 3), np.float32))["params"])(
+            jax.random.split(jax.random.PRNGKey(seed), n))
+
+    def compiled():   # (vmapped rollouts made, programs compiled for them)
+        return len(stages._EVAL_ROLLOUTS), sum(f._cache_size() for f in stages._EVAL_ROLLOUTS.values())
+
+    made, programs = compiled()
+    iql_scores, _ = ReturnsEvaluator(cfg, data, stages.evaluation_policy(iql_actor), 3)(
+        stacked(7, 0), jax.random.split(jax.random.PRNGKey(1), 7))
+    cpl_params, cpl_keys = stacked(1, 2), jax.random.split(jax.random.PRNGKey(3), 1)
+    cpl_scores, _ = ReturnsEvaluator(cfg, data, stages.evaluation_policy(cpl_actor), 3)(cpl_params, cpl_keys)
+    assert compiled() == (made + 1, programs + 1) and len(iql_scores) == 7 and len(cpl_scores) == 1
+    assert len(set(np.round(iql_scores, 5))) == 7
+    env = evaluation._cached_env("pointmass-eval-bucket", {})
+    direct = evaluation.mjx_rollout_fn(env, lambda p, o: cpl_actor.deterministic(p, o), 3, env.episode_length)
+    ref = float(np.mean(jax.vmap(direct)(cpl_params, cpl_keys)[0]))
+    assert cpl_scores[0] == pytest.approx(ref, rel=1e-5, abs=1e-5)
+    wider = NormalTanhPolicy(hidden_dims=(16,), action_dim=1)
+    ReturnsEvaluator(cfg, data, stages.evaluation_policy(wider), 3)(
+        jax.vmap(lambda k: wider.init(k, np.zeros((1, 3), np.float32))["params"])(jax.random.split(jax.random.PRNGKey(4), 2)),
+        jax.random.split(jax.random.PRNGKey(5), 2))
+    assert compiled() == (made + 2, programs + 2)

@@ -2,12 +2,12 @@
 
 Training SAC to expert takes minutes of GPU time per task and is not bit-reproducible across
 machines; its result is small. So the ``paper`` data preset does not train SAC: it rolls out the
-SAC actors stored in ``behaviour_policies/<task>.npz`` (+ ``.json``), kilobytes that live in the
-repository. On one device and jax version every rebuild gives the same arrays (their content hash
+SAC actors stored in ``behaviour_policies/<preset>/<task>.npz`` (+ ``.json``), kilobytes that live
+in the repository (the ``tiny`` preset of the CPU main job rebuilds the same way from its own bundles). On one device and jax version every rebuild gives the same arrays (their content hash
 is in every Table 1 record).
 
 A bundle holds the actors of the SAC checkpoints ``0 .. medium`` and the expert checkpoint of one
-full-preset SAC run (``export_bundle``), with every checkpoint's evaluation. The rebuild:
+SAC run at the preset's SAC settings (``export_bundle``), with every checkpoint's evaluation. The rebuild:
   * ``medium-replay`` (D4RL: SAC's replay buffer until the medium checkpoint): one block of rows
     per checkpoint interval (as many as SAC collected in it), the first block of uniform random
     actions (SAC's own start), block ``i >= 1`` of sampled actions of checkpoint ``i - 1``: the
@@ -60,8 +60,13 @@ class Bundle:
         return int(self.meta["expert_index"])
 
 
-def bundle_paths(task: str, folder=None) -> tuple[pathlib.Path, pathlib.Path]:
-    folder = pathlib.Path(folder) if folder is not None else BUNDLE_DIR
+def preset_bundle_folder(preset_name: str) -> pathlib.Path:
+    """Where a rebuilding data preset's committed bundles live: ``behaviour_policies/<preset>/``."""
+    return BUNDLE_DIR / preset_name
+
+
+def bundle_paths(task: str, folder) -> tuple[pathlib.Path, pathlib.Path]:
+    folder = pathlib.Path(folder)
     return folder / f"{task}.npz", folder / f"{task}.json"
 
 
@@ -103,7 +108,7 @@ def write_bundle(task: str, actors: Dict[int, Dict], meta: Dict, out_folder) -> 
     return str(npz_path), str(json_path)
 
 
-def load_bundle(task: str, folder=None) -> Bundle:
+def load_bundle(task: str, folder) -> Bundle:
     """The committed bundle of ``task`` (no pickle: npz arrays checked against the actor's shapes)."""
     npz_path, json_path = bundle_paths(task, folder)
     for p in (npz_path, json_path):
@@ -190,7 +195,7 @@ def rebuild_task(task: str, preset: LocomotionPreset, preset_name: str, root: st
     """The four datasets + references of ``task`` from its bundle (no SAC); same layout and keys
     as ``locomotion.build_task``. Pieces are hashed on the bundle's file digest and the preset."""
     rb = preset.rebuild
-    bundle = load_bundle(task, bundle_folder)
+    bundle = load_bundle(task, bundle_folder if bundle_folder is not None else preset_bundle_folder(preset_name))
     meta = bundle.meta
     _, med_key, exp_key, ref_key = locomotion.task_keys(task, seed)
     mr_key = jax.random.fold_in(med_key, 1)
@@ -306,22 +311,25 @@ def rebuild_task(task: str, preset: LocomotionPreset, preset_name: str, root: st
 
 # ----------------------------------------------------------------------------- CLI
 def main(argv=None) -> int:
-    """``python -m prefmmt_jax.generate.behaviour train --task hopper --root DIR --out DIR``: train
-    the full preset's SAC (resumable: rerun to continue), then write the task's bundle to ``--out``."""
+    """``python -m prefmmt_jax.generate.behaviour train --task hopper --root DIR [--preset paper]``:
+    train SAC at the preset's settings (resumable: rerun to continue), then write the task's bundle
+    to ``--out`` (default: the preset's folder, ``behaviour_policies/<preset>/``)."""
     import argparse
     import sys
 
-    from prefmmt_jax.generate.presets import get_preset
+    from prefmmt_jax.generate.presets import PRESETS, get_preset
 
+    rebuilding = sorted(name for name, spec in PRESETS.items() if spec.locomotion.rebuild is not None)
     p = argparse.ArgumentParser(prog="python -m prefmmt_jax.generate.behaviour",
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
-    t = sub.add_parser("train", help="train SAC (full preset) and export the task's bundle",
+    t = sub.add_parser("train", help="train SAC and export the task's bundle for a rebuilding preset",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     t.add_argument("--task", required=True, choices=locomotion.TASKS)
     t.add_argument("--root", required=True, help="working folder (SAC checkpoints, resume file)")
-    t.add_argument("--out", default=str(BUNDLE_DIR), help="where the bundle goes")
-    t.add_argument("--preset", default="full")
+    t.add_argument("--preset", default="paper", choices=rebuilding,
+                   help="the data preset the bundle serves (its SAC settings are trained)")
+    t.add_argument("--out", default=None, help="where the bundle goes; None: behaviour_policies/<preset>/")
     t.add_argument("--mjx_impl", "--mjx-impl", default="jax", choices=locomotion.MJX_IMPLS)
     t.add_argument("--max_seconds", type=float, default=None,
                    help="end SAC at the first checkpoint after this much training time (the bundle "
@@ -335,7 +343,8 @@ def main(argv=None) -> int:
         resume = os.path.join(locomotion.sac_dir(args.root, args.task), f"resume_{h[:16]}.npz")
         stop = None if args.max_seconds is None else (lambda rec: rec.train_seconds >= args.max_seconds)
         locomotion.train_behaviour_sac(args.task, lp, args.root, preset.seed, env, True, resume, stop)
-        out = export_bundle(args.task, args.root, args.out, env.observation_size, env.action_size)
+        out_folder = args.out if args.out is not None else preset_bundle_folder(args.preset)
+        out = export_bundle(args.task, args.root, out_folder, env.observation_size, env.action_size)
     except PrefMMTInputError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

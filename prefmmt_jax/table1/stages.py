@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import functools
+import math
 import pathlib
 import time
 from typing import Sequence
@@ -214,6 +215,34 @@ def oracle_rewards(cfg: Table1Config, data: TaskData) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- evaluation
+# MJX evaluations pad their run axis to a multiple of this, so programs of one task with a few runs
+# (CPL: its seeds) and with many (IQL: every column) share one compiled rollout on a CPU, where an
+# MJX compile takes a minute; the padded runs repeat the last real one and are dropped.
+EVAL_RUN_BUCKET = 8
+_EVAL_POLICIES: dict = {}
+_EVAL_ROLLOUTS: dict = {}
+
+
+def evaluation_policy(actor):
+    """``(params, obs) -> tanh(mu(s))`` of ``actor``, one function object per network shape:
+    dropout is off in evaluation, so IQL's and CPL's actors of the same layers share it (and with
+    it the compiled rollout)."""
+    key = actor.clone(dropout=0.0) if hasattr(actor, "dropout") else actor
+    if key not in _EVAL_POLICIES:
+        _EVAL_POLICIES[key] = lambda params, obs: key.deterministic(params, obs)
+    return _EVAL_POLICIES[key]
+
+
+def _vmapped_rollout(task: str, policy_fn, n_episodes: int, max_steps):
+    from prefmmt_jax.envs import evaluation
+    env = evaluation._cached_env(evaluation.canonical_task(task), {})
+    steps = int(max_steps or env.episode_length)
+    cache_key = (id(env), policy_fn, int(n_episodes), steps)
+    if cache_key not in _EVAL_ROLLOUTS:
+        _EVAL_ROLLOUTS[cache_key] = jax.jit(jax.vmap(evaluation.mjx_rollout_fn(env, policy_fn, n_episodes, steps)))
+    return _EVAL_ROLLOUTS[cache_key]
+
+
 class RunEvaluator:
     """Scores for a stacked batch of policies: vmapped over runs x episodes for MJX tasks, one
     batched MetaWorld env reused for every run."""
@@ -243,15 +272,12 @@ class RunEvaluator:
         and be sharded over the run axis: MJX rollouts then run sharded, like the learners)."""
         n_runs = int(keys.shape[0])
         if self.kind == "mjx":
-            from prefmmt_jax.envs import evaluation
             if self._vmapped is None:
-                env = evaluation._cached_env(evaluation.canonical_task(self.task), {})
-                steps = int(self.max_steps or env.episode_length)
-                rollout = evaluation.mjx_rollout_fn(env, self.policy_fn, self.n_episodes, steps)
-                self._vmapped = jax.jit(jax.vmap(rollout))
+                self._vmapped = _vmapped_rollout(self.task, self.policy_fn, self.n_episodes, self.max_steps)
             mesh = par.run_mesh()
-            params_p, _ = par.pad_runs(params_stacked, par.mesh_size(mesh))
-            keys_p, _ = par.pad_runs(keys, par.mesh_size(mesh))
+            bucket = math.lcm(EVAL_RUN_BUCKET, par.mesh_size(mesh))
+            params_p, _ = par.pad_runs(par.unpad(params_stacked, n_runs), bucket)
+            keys_p, _ = par.pad_runs(keys, bucket)
             params_p, keys_p = par.shard_runs((params_p, keys_p), mesh)
             returns, lengths, success, _ = jax.device_get(par.unpad(self._vmapped(params_p, keys_p), n_runs))
             scores, extras = [], []
@@ -354,11 +380,8 @@ def _train_and_evaluate(cfg: Table1Config, data: TaskData, actor, update, states
     {"train", "eval"} of the program (compiles included)."""
     from tqdm.auto import tqdm
 
-    def policy(params, obs):
-        return actor.deterministic(params, obs)
-
     schedule = cfg.eval_schedule(data.spec.name)
-    evaluator = RunEvaluator(cfg, data, policy, schedule.episodes)
+    evaluator = RunEvaluator(cfg, data, evaluation_policy(actor), schedule.episodes)
     eval_keys = _run_keys(seeds, _EVAL_TAG)
     histories = [[] for _ in range(n_real)]
     extras = [[] for _ in range(n_real)]
