@@ -194,7 +194,8 @@ def test_table1_programs_of_one_task_share_one_compiled_rollout():
             jax.random.split(jax.random.PRNGKey(seed), n))
 
     def compiled():   # (vmapped rollouts made, programs compiled for them)
-        return len(stages._EVAL_ROLLOUTS), sum(f._cache_size() for f in stages._EVAL_ROLLOUTS.values())
+        runs = [fn for key, (_, fn) in evaluation._ROLLOUT_CACHE.items() if key[0] == "runs"]
+        return len(runs), sum(f._cache_size() for f in runs)
 
     made, programs = compiled()
     iql_scores, _ = ReturnsEvaluator(cfg, data, stages.evaluation_policy(iql_actor), 3)(

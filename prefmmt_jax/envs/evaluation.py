@@ -112,6 +112,18 @@ def mjx_rollout_fn(env, policy_fn: PolicyFn, n_episodes: int, n_steps: int) -> C
     return fn
 
 
+def mjx_runs_rollout_fn(env, policy_fn: PolicyFn, n_episodes: int, n_steps: int) -> Callable:
+    """``mjx_rollout_fn`` vmapped over a leading run axis of ``(params, key)``, jitted (cached the
+    same way, so every caller with the same policy function shares its compiled programs)."""
+    cache_key = ("runs", id(env), policy_fn, int(n_episodes), int(n_steps))
+    hit = _ROLLOUT_CACHE.get(cache_key)
+    if hit is not None and hit[0] is env:
+        return hit[1]
+    fn = jax.jit(jax.vmap(mjx_rollout_fn(env, policy_fn, n_episodes, n_steps)))
+    _ROLLOUT_CACHE[cache_key] = (env, fn)
+    return fn
+
+
 def _jitted_policy(policy_fn: PolicyFn) -> Callable:
     hit = _JIT_POLICIES.get(id(policy_fn))
     if hit is None or hit[0] is not policy_fn:

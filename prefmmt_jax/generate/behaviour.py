@@ -3,11 +3,12 @@
 Training SAC to expert takes minutes of GPU time per task and is not bit-reproducible across
 machines; its result is small. So the ``paper`` data preset does not train SAC: it rolls out the
 SAC actors stored in ``behaviour_policies/<preset>/<task>.npz`` (+ ``.json``), kilobytes that live
-in the repository (the ``tiny`` preset of the CPU main job rebuilds the same way from its own bundles). On one device and jax version every rebuild gives the same arrays (their content hash
-is in every Table 1 record).
+in the repository. On one device and jax version every rebuild gives the same arrays (their content
+hash is in every Table 1 record).
 
 A bundle holds the actors of the SAC checkpoints ``0 .. medium`` and the expert checkpoint of one
-SAC run at the preset's SAC settings (``export_bundle``), with every checkpoint's evaluation. The rebuild:
+SAC run at the preset's SAC settings (``export_bundle``), with every checkpoint's evaluation.
+The rebuild:
   * ``medium-replay`` (D4RL: SAC's replay buffer until the medium checkpoint): one block of rows
     per checkpoint interval (as many as SAC collected in it), the first block of uniform random
     actions (SAC's own start), block ``i >= 1`` of sampled actions of checkpoint ``i - 1``: the

@@ -220,7 +220,6 @@ def oracle_rewards(cfg: Table1Config, data: TaskData) -> np.ndarray:
 # MJX compile takes a minute; the padded runs repeat the last real one and are dropped.
 EVAL_RUN_BUCKET = 8
 _EVAL_POLICIES: dict = {}
-_EVAL_ROLLOUTS: dict = {}
 
 
 def evaluation_policy(actor):
@@ -231,16 +230,6 @@ def evaluation_policy(actor):
     if key not in _EVAL_POLICIES:
         _EVAL_POLICIES[key] = lambda params, obs: key.deterministic(params, obs)
     return _EVAL_POLICIES[key]
-
-
-def _vmapped_rollout(task: str, policy_fn, n_episodes: int, max_steps):
-    from prefmmt_jax.envs import evaluation
-    env = evaluation._cached_env(evaluation.canonical_task(task), {})
-    steps = int(max_steps or env.episode_length)
-    cache_key = (id(env), policy_fn, int(n_episodes), steps)
-    if cache_key not in _EVAL_ROLLOUTS:
-        _EVAL_ROLLOUTS[cache_key] = jax.jit(jax.vmap(evaluation.mjx_rollout_fn(env, policy_fn, n_episodes, steps)))
-    return _EVAL_ROLLOUTS[cache_key]
 
 
 class RunEvaluator:
@@ -273,7 +262,10 @@ class RunEvaluator:
         n_runs = int(keys.shape[0])
         if self.kind == "mjx":
             if self._vmapped is None:
-                self._vmapped = _vmapped_rollout(self.task, self.policy_fn, self.n_episodes, self.max_steps)
+                from prefmmt_jax.envs import evaluation
+                env = evaluation._cached_env(evaluation.canonical_task(self.task), {})
+                self._vmapped = evaluation.mjx_runs_rollout_fn(env, self.policy_fn, self.n_episodes,
+                                                               int(self.max_steps or env.episode_length))
             mesh = par.run_mesh()
             bucket = math.lcm(EVAL_RUN_BUCKET, par.mesh_size(mesh))
             params_p, _ = par.pad_runs(par.unpad(params_stacked, n_runs), bucket)
