@@ -137,6 +137,11 @@ class RunTracker:
         atomic_write_bytes(self.metrics_path, buffer.getvalue().encode("utf-8"))
 
     def _append_csv(self, row: dict) -> None:
+        from prefmmt_jax.data.lock import file_lock
+        with file_lock(self.metrics_path):     # concurrent slices of one table share the file
+            self._append_csv_locked(row)
+
+    def _append_csv_locked(self, row: dict) -> None:
         exists = os.path.isfile(self.metrics_path) and os.path.getsize(self.metrics_path) > 0
         if exists and self.restart_on is not None and self._last_step is None:
             header, rows = self._read_rows()   # first row of a resumed run: keep the earlier ones only

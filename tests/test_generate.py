@@ -408,3 +408,32 @@ def test_best_expert_rule_builds_from_the_best_checkpoint(monkeypatch, tmp_path)
     assert mr["expert_checkpoint"] == expert and np.isclose(mr["expert_eval_return"], returns[expert])
     refs = json.load(open(os.path.join(root, "references", "hopper.json")))
     assert refs["expert_checkpoint"] == expert and "best" in refs["note"]
+
+
+def test_two_builders_of_one_task_family_build_it_once(tmp_path, monkeypatch, capsys):
+    """A second builder (another slice on the same cache) waits for the first, then finds every
+    piece done: SAC ran once (without the family lock, or the manifest re-read, it ran twice)."""
+    import threading
+    sac_calls, started = [], threading.Event()
+    real_sac = locomotion.train_behaviour_sac
+
+    def counted_sac(*args, **kwargs):
+        sac_calls.append(args[0])
+        started.set()
+        return real_sac(*args, **kwargs)
+
+    monkeypatch.setattr(locomotion, "train_behaviour_sac", counted_sac)
+    results = {}
+
+    def build(name):
+        results[name] = api.build("test", ["hopper-medium-replay"], tmp_path, progress=False,
+                                  env_factory=ENV_FACTORY)
+
+    first = threading.Thread(target=build, args=("first",))
+    first.start()
+    assert started.wait(120)
+    build("second")
+    first.join()
+    assert sac_calls == ["hopper"]
+    assert results["first"] == results["second"]
+    assert "waiting for another build of hopper" in capsys.readouterr().err

@@ -10,7 +10,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import os
-from typing import Iterator
+from typing import Callable, Iterator, Optional
 
 from prefmmt_jax.data.atomic import make_dirs, output_errors
 
@@ -22,14 +22,20 @@ def lock_path(path: str | os.PathLike) -> str:
 
 
 @contextlib.contextmanager
-def file_lock(path: str | os.PathLike) -> Iterator[None]:
-    """Hold the exclusive lock of `path` (blocks until the other holders are done)."""
+def file_lock(path: str | os.PathLike, on_wait: Optional[Callable[[], None]] = None) -> Iterator[None]:
+    """Hold the exclusive lock of `path` (blocks until the other holders are done). `on_wait()` is
+    called once if another holder has it, before blocking (to say what is being waited for)."""
     target = lock_path(path)
     make_dirs(os.path.dirname(os.path.abspath(target)))
     with output_errors(target):
         fd = os.open(target, os.O_RDWR | os.O_CREAT, 0o666)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if on_wait is not None:
+                on_wait()
+            fcntl.flock(fd, fcntl.LOCK_EX)
         yield
     finally:
         os.close(fd)  # closing the descriptor releases the lock

@@ -20,9 +20,11 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import os
+import sys
 from typing import Callable, Dict, Iterable, Optional, Tuple
 
 from prefmmt_jax.data.atomic import make_dirs
+from prefmmt_jax.data.lock import file_lock
 from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.generate import locomotion, metaworld
 from prefmmt_jax.generate.manifest import Manifest
@@ -106,59 +108,65 @@ def build(preset: str, tasks: Iterable[str], cache_dir=None, progress: bool = Tr
         if domain == "antmaze":
             results[base] = _antmaze(base, preset, cache_dir)
             continue
-        if domain == "locomotion":
-            if spec.locomotion.rebuild is not None:      # from the committed behaviour policies
-                from prefmmt_jax.generate import behaviour
-                paths = behaviour.rebuild_task(base, spec.locomotion, preset, root, manifest, spec.seed,
-                                               env_factory=env_factory, progress=progress,
-                                               after_piece=after_piece, bundle_folder=bundle_folder)
+        # one builder per task family at a time: a concurrent slice of the same family waits,
+        # then finds the pieces done in the manifest instead of building them twice
+        with file_lock(os.path.join(root, "locks", base),
+                       on_wait=lambda b=base: print(f"[datasets] waiting for another build of {b} in {root}",
+                                                    file=sys.stderr, flush=True)):
+            manifest.refresh()
+            if domain == "locomotion":
+                if spec.locomotion.rebuild is not None:      # from the committed behaviour policies
+                    from prefmmt_jax.generate import behaviour
+                    paths = behaviour.rebuild_task(base, spec.locomotion, preset, root, manifest, spec.seed,
+                                                   env_factory=env_factory, progress=progress,
+                                                   after_piece=after_piece, bundle_folder=bundle_folder)
+                else:
+                    paths = locomotion.build_task(base, spec.locomotion, preset, root, manifest, spec.seed,
+                                                  env_factory=env_factory, progress=progress,
+                                                  after_piece=after_piece, mjx_impl=mjx_impl)
+                import json
+                with open(paths["references"], "r", encoding="utf-8") as handle:
+                    ref_file = _write_references(root, cache_dir, preset, base, json.load(handle))
+                for kind in locomotion.DATASETS:
+                    env_id = locomotion.dataset_id(base, kind)
+                    entry = {"hdf5": paths[kind], "env_id": env_id, "task": f"{base}-{kind}", "domain": domain,
+                             "root": root, "references": ref_file, "reference_record": paths["references"]}
+                    if kind in LABELLED_LOCOMOTION:
+                        name = f"labels/{env_id}"
+                        manifest.run(name, recipe_hash("labels", manifest.pieces[paths["pieces"][kind]]["hash"],
+                                                       spec.labels, loco_ql),
+                                     label_outputs(os.path.join(root, "labels"), env_id, n_pairs),
+                                     lambda p=paths[kind], e=env_id: build_labels(
+                                         p, e, "locomotion", os.path.join(root, "labels"), n_pairs,
+                                         loco_ql, spec.labels.seed, {"preset": preset}))
+                        if after_piece:
+                            after_piece(name)
+                        entry["labels"] = _labels_info(root, env_id, loco_ql, n_pairs)
+                    results[f"{base}-{kind}"] = entry
             else:
-                paths = locomotion.build_task(base, spec.locomotion, preset, root, manifest, spec.seed,
-                                              env_factory=env_factory, progress=progress,
-                                              after_piece=after_piece, mjx_impl=mjx_impl)
-            import json
-            with open(paths["references"], "r", encoding="utf-8") as handle:
-                ref_file = _write_references(root, cache_dir, preset, base, json.load(handle))
-            for kind in locomotion.DATASETS:
-                env_id = locomotion.dataset_id(base, kind)
-                entry = {"hdf5": paths[kind], "env_id": env_id, "task": f"{base}-{kind}", "domain": domain,
-                         "root": root, "references": ref_file, "reference_record": paths["references"]}
-                if kind in LABELLED_LOCOMOTION:
-                    name = f"labels/{env_id}"
-                    manifest.run(name, recipe_hash("labels", manifest.pieces[paths["pieces"][kind]]["hash"],
-                                                   spec.labels, loco_ql),
-                                 label_outputs(os.path.join(root, "labels"), env_id, n_pairs),
-                                 lambda p=paths[kind], e=env_id: build_labels(
-                                     p, e, "locomotion", os.path.join(root, "labels"), n_pairs,
-                                     loco_ql, spec.labels.seed, {"preset": preset}))
-                    if after_piece:
-                        after_piece(name)
-                    entry["labels"] = _labels_info(root, env_id, loco_ql, n_pairs)
-                results[f"{base}-{kind}"] = entry
-        else:
-            path = metaworld.dataset_path(root, base)
-            ref_path = os.path.join(root, "references", f"{base}.json")
-            h = recipe_hash("metaworld", base, preset, mw_preset, spec.seed, {"layout": metaworld.DATA_LAYOUT})
+                path = metaworld.dataset_path(root, base)
+                ref_path = os.path.join(root, "references", f"{base}.json")
+                h = recipe_hash("metaworld", base, preset, mw_preset, spec.seed, {"layout": metaworld.DATA_LAYOUT})
 
-            def build_mw(b=base):
-                stats = metaworld.build_task(b, mw_preset, preset, root, spec.seed, progress)
-                metaworld.reference_returns(b, stats, root)
-                return {"level_stats": stats}
+                def build_mw(b=base):
+                    stats = metaworld.build_task(b, mw_preset, preset, root, spec.seed, progress)
+                    metaworld.reference_returns(b, stats, root)
+                    return {"level_stats": stats}
 
-            manifest.run(f"{base}/dataset", h, [path, ref_path], build_mw)
-            if after_piece:
-                after_piece(f"{base}/dataset")
-            name = f"labels/{base}"
-            manifest.run(name, recipe_hash("labels", h, spec.labels, METAWORLD_QUERY_LEN),
-                         label_outputs(os.path.join(root, "labels"), base, n_pairs),
-                         lambda b=base, p=path: build_labels(p, b, "metaworld", os.path.join(root, "labels"),
-                                                             n_pairs, METAWORLD_QUERY_LEN, spec.labels.seed,
-                                                             {"preset": preset}))
-            if after_piece:
-                after_piece(name)
-            results[base] = {"hdf5": path, "env_id": base, "task": base, "domain": domain, "root": root,
-                             "references": None, "reference_record": ref_path,
-                             "labels": _labels_info(root, base, METAWORLD_QUERY_LEN, n_pairs)}
+                manifest.run(f"{base}/dataset", h, [path, ref_path], build_mw)
+                if after_piece:
+                    after_piece(f"{base}/dataset")
+                name = f"labels/{base}"
+                manifest.run(name, recipe_hash("labels", h, spec.labels, METAWORLD_QUERY_LEN),
+                             label_outputs(os.path.join(root, "labels"), base, n_pairs),
+                             lambda b=base, p=path: build_labels(p, b, "metaworld", os.path.join(root, "labels"),
+                                                                 n_pairs, METAWORLD_QUERY_LEN, spec.labels.seed,
+                                                                 {"preset": preset}))
+                if after_piece:
+                    after_piece(name)
+                results[base] = {"hdf5": path, "env_id": base, "task": base, "domain": domain, "root": root,
+                                 "references": None, "reference_record": ref_path,
+                                 "labels": _labels_info(root, base, METAWORLD_QUERY_LEN, n_pairs)}
     return results
 
 

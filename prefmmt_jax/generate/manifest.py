@@ -84,6 +84,11 @@ class Manifest:
         with open(self.path, "r", encoding="utf-8") as handle:
             return dict(json.load(handle)["pieces"])
 
+    def refresh(self) -> None:
+        """Take in what other builders recorded since this object read the file."""
+        with file_lock(self.path):
+            self.pieces.update(self._read_disk())
+
     def save(self, only: Optional[List[str]] = None):
         """Write the manifest. With ``only``, merge just those entries into what is on disk, so
         two Manifest objects on one root (e.g. the AntMaze builder's) never drop each other's."""

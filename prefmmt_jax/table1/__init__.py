@@ -12,7 +12,8 @@
                    apart for generated rows; best marked from 3 seeds), the preference headline
   outputs.py       what a run writes and prints: ``preferences.md`` first, then the tables and plots
   plots.py         learning curves per task (PNG)
-  cli.py           ``python -m prefmmt_jax.table1.cli [--quick] [--seeds] [--tasks] [--methods]``
+  jobs.py          ``--jobs N``: the tasks as concurrent slices (one process each) on one results folder
+  cli.py           ``python -m prefmmt_jax.table1.cli [--quick] [--seeds] [--tasks] [--methods] [--jobs]``
 
 Submodules are imported on use, so importing this package is cheap.
 """

@@ -17,6 +17,7 @@ import sys
 import time
 
 from prefmmt_jax import cli_common as cli
+from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.table1 import config as tcfg
 
 METRIC_COLUMNS = ("task", "method", "seed", "step", "score", "mean_return", "success_rate", "wall_time")
@@ -56,6 +57,13 @@ def build_parser() -> cli.Parser:
     p.add_argument("--iql_adam_moments", choices=tcfg.IQL_DTYPES, default=None,
                    help="IQL's Adam moments (bfloat16: stochastic rounding, faster when vmapped)")
     p.add_argument("--render_only", action="store_true", help="only rebuild tables/plots from the records")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="run the tasks as up to N concurrent slices, one process each (table1.jobs); "
+                        "None: 2 with --quick (its 2 CPU cores), else 1")
+    p.add_argument("--rewards_only", action="store_true",
+                   help="only train the pending runs' reward models (a slice beside another of the same task)")
+    p.add_argument("--no_outputs", action="store_true",
+                   help="write records, not the tables (a slice of a larger run: --render_only at the end)")
     p.add_argument("--no_progress", action="store_true", help="no progress bars")
     cli.add_logger(p)
     p.add_argument("--no_compile_cache", action="store_true",
@@ -101,7 +109,9 @@ def enable_compile_cache(cfg: tcfg.Table1Config) -> str:
 
 
 def main(argv=None) -> int:
-    return cli.run_main(build_parser(), run, argv)
+    parser = build_parser()
+    parser.set_defaults(argv=None if argv is None else list(argv))   # the slices of --jobs repeat it
+    return cli.run_main(parser, run, argv)
 
 
 def run(args) -> int:
@@ -115,19 +125,42 @@ def run(args) -> int:
     if args.render_only:
         runner.write_outputs_for(cfg, runner.selected_records(cfg), log=log)
         return 0
+    jobs = args.jobs if args.jobs is not None else (2 if args.quick else 1)
+    if jobs < 1:
+        raise PrefMMTInputError(f"--jobs must be >= 1, got {jobs}", field="jobs", expected="a positive integer")
     from prefmmt_jax.table1.render import banner_lines, table_title
     from prefmmt_jax.table1.stages import real_stages
     from prefmmt_jax.tracking import RunTracker
     banner = {"preset": cfg.preset, "seeds": list(cfg.seeds), "iql_updates": cfg.iql_updates,
               "reward_epochs": cfg.reward_epochs, "model_preset": cfg.model_preset, "num_query": cfg.num_query,
               "eval_episodes": {t: cfg.eval_schedule(t).episodes for t in cfg.tasks}}
-    log("\n".join(["#" * 100, table_title(banner), *banner_lines(banner), "#" * 100]))
+    if not (args.rewards_only or args.no_outputs):
+        log("\n".join(["#" * 100, table_title(banner), *banner_lines(banner), "#" * 100]))
     t0 = time.time()
-    with RunTracker(cfg.results_dir, {"table1": cfg.to_dict()}, backend=args.logger, columns=METRIC_COLUMNS,
-                    project=args.wandb_project, name=f"table1-{cfg.preset}", enabled=is_main_process()) as tracker:
-        runner.run_table1(cfg, real_stages(on_eval=tracker.log), progress=not args.no_progress, log=log)
-    log(f"Table 1 ({cfg.preset}) done in {time.time() - t0:.0f} s")
+    tracked = dict(backend=args.logger, columns=METRIC_COLUMNS, project=args.wandb_project,
+                   name=f"table1-{cfg.preset}", enabled=is_main_process())
+    if jobs > 1 and jax_process_count() == 1:
+        from prefmmt_jax.table1 import jobs as table_jobs
+        slices = table_jobs.plan_slices(cfg, jobs)
+        log(f"Table 1 ({cfg.preset}): {len(slices)} slices, {jobs} at a time, logs in "
+            f"{os.path.join(cfg.results_dir, 'logs')}")
+        code = table_jobs.run_slices(slices, list(sys.argv[1:] if args.argv is None else args.argv), jobs,
+                                     cfg.results_dir, emit=log)
+        if code != 0:
+            return code
+        with RunTracker(cfg.results_dir, {"table1": cfg.to_dict()}, **tracked):   # the whole run's config.json
+            runner.write_outputs_for(cfg, runner.selected_records(cfg), log=log)
+    else:
+        with RunTracker(cfg.results_dir, {"table1": cfg.to_dict()}, **tracked) as tracker:
+            runner.run_table1(cfg, real_stages(on_eval=tracker.log), progress=not args.no_progress, log=log,
+                              write_outputs=not args.no_outputs, rewards_only=args.rewards_only)
+    log(f"Table 1 ({cfg.preset}){' reward models' if args.rewards_only else ''} done in {time.time() - t0:.0f} s")
     return 0
+
+
+def jax_process_count() -> int:
+    import jax
+    return jax.process_count()
 
 
 if __name__ == "__main__":

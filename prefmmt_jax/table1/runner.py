@@ -20,6 +20,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from prefmmt_jax.data.lock import file_lock
 from prefmmt_jax.table1.config import (ORACLE, POLICY_METHODS, REWARD_MODEL_METHODS,
                                             Table1Config, TaskSpec)
 from prefmmt_jax.table1.records import ResultRecord, ResultStore, RunResult, make_record
@@ -124,8 +125,9 @@ def _progress(total, enabled, desc):
 
 
 def run_task(cfg: Table1Config, stages: Stages, spec: TaskSpec, todo: Sequence[tuple[str, int]],
-             store: ResultStore, on_record=None, log=print) -> list[ResultRecord]:
-    """Do the pending runs of one task; add each record to ``store`` as soon as it exists."""
+             store: ResultStore, on_record=None, log=print, rewards_only: bool = False) -> list[ResultRecord]:
+    """Do the pending runs of one task; add each record to ``store`` as soon as it exists.
+    ``rewards_only``: train the missing reward models of the pending runs and stop (no records)."""
     from prefmmt_jax.provenance import provenance
 
     fp = cfg.fingerprint(spec.name)
@@ -159,14 +161,20 @@ def run_task(cfg: Table1Config, stages: Stages, spec: TaskSpec, todo: Sequence[t
         if not mseeds:
             continue
         dirs = [checkpoint_dir(cfg, spec.name, method, s, data.info.get("data_hash")) for s in mseeds]
-        missing = [(s, d) for s, d in zip(mseeds, dirs) if not stages.checkpoint_ready(d)]
         times = stage_seconds.setdefault(method, {})
-        if missing:
-            log(f"[{spec.name}] training {method} reward model, seeds {[s for s, _ in missing]}")
-            t0 = time.perf_counter()
-            stages.train_reward(cfg, data, queries, method, tuple(s for s, _ in missing),
-                                [d for _, d in missing])
-            times["reward_training"] = round(time.perf_counter() - t0, 2)
+        # one trainer of a (task, method) at a time: a concurrent slice that reaches the same reward
+        # models waits here, then finds them ready instead of training them twice
+        with file_lock(dirs[0].parent, on_wait=lambda m=method: log(
+                f"[{spec.name}] waiting for another process training {m}")):
+            missing = [(s, d) for s, d in zip(mseeds, dirs) if not stages.checkpoint_ready(d)]
+            if missing:
+                log(f"[{spec.name}] training {method} reward model, seeds {[s for s, _ in missing]}")
+                t0 = time.perf_counter()
+                stages.train_reward(cfg, data, queries, method, tuple(s for s, _ in missing),
+                                    [d for _, d in missing])
+                times["reward_training"] = round(time.perf_counter() - t0, 2)
+        if rewards_only:
+            continue
         for s, d in zip(mseeds, dirs):
             reward_infos[(method, s)] = stages.reward_info(d)
         t0 = time.perf_counter()
@@ -177,6 +185,8 @@ def run_task(cfg: Table1Config, stages: Stages, spec: TaskSpec, todo: Sequence[t
         names += [method] * len(mseeds)
         seeds += mseeds
         reward_rows += list(rewards)
+    if rewards_only:
+        return written
     if stages.analyze_rewards is not None and _process()[0] == 0:
         ready = {}
         for method in [m for m in cfg.methods if m in REWARD_MODEL_METHODS]:
@@ -216,25 +226,29 @@ def run_task(cfg: Table1Config, stages: Stages, spec: TaskSpec, todo: Sequence[t
 
 
 def run_table1(cfg: Table1Config, stages: Stages, *, progress: bool = True, write_outputs: bool = True,
-               log=print) -> list[ResultRecord]:
-    """Run every pending (task, method, seed) of ``cfg``; return all records of the config."""
+               log=print, rewards_only: bool = False) -> list[ResultRecord]:
+    """Run every pending (task, method, seed) of ``cfg``; return all records of the config.
+    ``rewards_only``: only train the pending runs' missing reward models (``run_task``)."""
     store = ResultStore(results_path(cfg))
     todo = pending_runs(cfg, store)
     total = sum(len(v) for v in todo.values())
     n_all = len(cfg.tasks) * len(cfg.methods) * len(cfg.seeds)
-    log(f"Table 1 ({cfg.preset}): {total} of {n_all} runs to do, results in {results_path(cfg)}")
-    bar = _progress(total, progress and total > 0, "table1 runs")
+    if rewards_only:
+        log(f"Table 1 ({cfg.preset}): the reward models of {total} pending runs")
+    else:
+        log(f"Table 1 ({cfg.preset}): {total} of {n_all} runs to do, results in {results_path(cfg)}")
+    bar = _progress(total, progress and total > 0 and not rewards_only, "table1 runs")
     try:
         for spec in cfg.task_specs:
             if not todo[spec.name]:
                 continue
             run_task(cfg, stages, spec, todo[spec.name], store,
-                     on_record=(lambda rec: bar.update(1)) if bar else None, log=log)
+                     on_record=(lambda rec: bar.update(1)) if bar else None, log=log, rewards_only=rewards_only)
     finally:
         if bar:
             bar.close()
     records = selected_records(cfg, store)
-    if write_outputs and _process()[0] == 0:
+    if write_outputs and not rewards_only and _process()[0] == 0:
         write_outputs_for(cfg, records, log=log)
     return records
 
