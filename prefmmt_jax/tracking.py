@@ -28,6 +28,7 @@ import sys
 import time
 from typing import Any, Iterable, Mapping, Sequence
 
+from prefmmt_jax.data.lock import file_lock
 from prefmmt_jax.errors import PrefMMTInputError
 
 BACKENDS = ("csv", "tensorboard", "wandb")
@@ -137,7 +138,6 @@ class RunTracker:
         atomic_write_bytes(self.metrics_path, buffer.getvalue().encode("utf-8"))
 
     def _append_csv(self, row: dict) -> None:
-        from prefmmt_jax.data.lock import file_lock
         with file_lock(self.metrics_path):     # concurrent slices of one table share the file
             self._append_csv_locked(row)
 

@@ -53,27 +53,38 @@ def test_rewards_only_trains_the_pending_reward_models_and_records_nothing(tmp_p
 
 
 def test_two_slices_of_one_task_train_each_reward_model_once(tmp_path):
-    """Two processes' worth of runners on one task at once: the (task, method) lock makes the second
-    wait for a model the first is training and then use it (without the lock both would train it)."""
-    cfg = small_config(tmp_path, tasks=("hopper-medium-replay",))
+    """Two runners on one task at once: the (task, method) lock makes the second wait for the model
+    the first is training and then use it (without the lock both would train it)."""
+    cfg = small_config(tmp_path, tasks=("hopper-medium-replay",), methods=("PrefMMT",))
     stages, calls, trained = counting_stages()
-    slow_train = stages.train_reward
+    training, release = threading.Event(), threading.Event()
+    first_train = stages.train_reward
 
-    def train_reward(*args):
-        time.sleep(0.2)                  # long enough for the other slice to arrive meanwhile
-        slow_train(*args)
+    def held_train(*args):             # the helper's training lasts until the runner is seen waiting
+        training.set()
+        assert release.wait(30)
+        first_train(*args)
 
-    slow = dataclasses.replace(stages, train_reward=train_reward)
     waits = []
-    reversed_cfg = cfg.replace(methods=tuple(REWARD_METHODS[::-1]))
-    helper = threading.Thread(target=run_table1, args=(reversed_cfg, slow),
-                              kwargs=dict(progress=False, log=waits.append, rewards_only=True))
+    helper = threading.Thread(target=run_table1, args=(cfg, dataclasses.replace(stages, train_reward=held_train)),
+                              kwargs=dict(progress=False, log=lambda *_: None, rewards_only=True))
     helper.start()
-    records = run_table1(cfg, slow, progress=False, log=waits.append, write_outputs=False)
+    assert training.wait(30)
+
+    def watch():                       # release the helper once the runner waits (or after 10 s)
+        deadline = time.time() + 10
+        while time.time() < deadline and not any("waiting for another process" in str(w) for w in waits):
+            time.sleep(0.01)
+        release.set()
+
+    watcher = threading.Thread(target=watch)
+    watcher.start()
+    records = run_table1(cfg, stages, progress=False, log=waits.append, write_outputs=False)
     helper.join()
-    assert sorted(trained) == sorted(("hopper-medium-replay", m, s) for m in REWARD_METHODS for s in (0, 1))
-    assert any("waiting for another process training" in str(w) for w in waits)
-    assert len(records) == 16
+    watcher.join()
+    assert sorted(trained) == [("hopper-medium-replay", "PrefMMT", 0), ("hopper-medium-replay", "PrefMMT", 1)]
+    assert any("waiting for another process training PrefMMT" in str(w) for w in waits)
+    assert len(records) == 2
 
 
 FAKE_CLI = """

@@ -116,7 +116,7 @@ def main(argv=None) -> int:
 
 def run(args) -> int:
     from prefmmt_jax.parallel import is_main_process, maybe_initialize_distributed
-    maybe_initialize_distributed()
+    distributed = maybe_initialize_distributed()
     cfg = config_from_args(args)
     if not args.no_compile_cache:
         enable_compile_cache(cfg)
@@ -139,7 +139,7 @@ def run(args) -> int:
     t0 = time.time()
     tracked = dict(backend=args.logger, columns=METRIC_COLUMNS, project=args.wandb_project,
                    name=f"table1-{cfg.preset}", enabled=is_main_process())
-    if jobs > 1 and jax_process_count() == 1:
+    if jobs > 1 and not distributed:      # several hosts already split the work (parallel.py)
         from prefmmt_jax.table1 import jobs as table_jobs
         slices = table_jobs.plan_slices(cfg, jobs)
         log(f"Table 1 ({cfg.preset}): {len(slices)} slices, {jobs} at a time, logs in "
@@ -157,10 +157,6 @@ def run(args) -> int:
     log(f"Table 1 ({cfg.preset}){' reward models' if args.rewards_only else ''} done in {time.time() - t0:.0f} s")
     return 0
 
-
-def jax_process_count() -> int:
-    import jax
-    return jax.process_count()
 
 
 if __name__ == "__main__":
