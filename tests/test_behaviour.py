@@ -117,7 +117,7 @@ def test_bundles_live_per_preset_inside_the_package_data(capsys):
     cfg.read(root / "setup.cfg")
     globs = [g.strip() for g in cfg["options.package_data"]["prefmmt_jax.generate"].split(",")]
     package = root / "prefmmt_jax" / "generate"
-    for name in ("paper", "test-rebuild"):
+    for name in ("paper", "tiny", "test-rebuild"):
         npz, meta = behaviour.bundle_paths("hopper", behaviour.preset_bundle_folder(name))
         for path in (npz, meta):
             rel = path.relative_to(package).as_posix()
@@ -126,3 +126,50 @@ def test_bundles_live_per_preset_inside_the_package_data(capsys):
     with pytest.raises(SystemExit) as stop:
         behaviour.main(["train", "--task", "hopper", "--root", "unused", "--preset", "full"])
     assert stop.value.code == 2 and "paper" in capsys.readouterr().err
+
+
+def test_grouped_rollout_runs_each_groups_policy_in_its_own_lanes():
+    """Lanes [g * L, (g + 1) * L) act with group g's actor and mode: a swapped axis mixes them."""
+    from prefmmt_jax.rl import sac
+    env = ENV_FACTORY("hopper", 40) if ENV_FACTORY is not None else None
+    if env is None:
+        pytest.skip("needs the toy env")
+    hidden = PRESET.locomotion.sac.hidden_dims
+    actor = TanhGaussianPolicy(hidden_dims=hidden, action_dim=ACT_DIM)
+    a0, a1, a2 = (actor.init_params(jax.random.PRNGKey(i), OBS_DIM) for i in range(3))
+    params = jax.tree_util.tree_map(lambda *x: np.stack(x), a0, a1, a2)
+    modes = np.array([sac.MODE_UNIFORM, sac.MODE_DETERMINISTIC, sac.MODE_SAMPLE], np.int32)
+    reset, rollout = sac.make_rollout_fn(env, hidden, 6, 5, groups=3)
+    _, traj = rollout(params, reset(jax.random.PRNGKey(7)), modes)
+    obs, act, logp = (np.asarray(traj[k]) for k in ("observations", "actions", "log_probs"))   # [T, 6, ...]
+    np.testing.assert_allclose(logp[:, :2], -ACT_DIM * np.log(2.0), rtol=1e-6)
+    det = np.asarray(actor.deterministic(a1, obs[:, 2:4].reshape(-1, OBS_DIM))).reshape(act[:, 2:4].shape)
+    np.testing.assert_allclose(act[:, 2:4], det, rtol=1e-5, atol=1e-6)
+    lp2 = np.asarray(actor.log_prob(a2, obs[:, 4:].reshape(-1, OBS_DIM), act[:, 4:].reshape(-1, ACT_DIM)))
+    np.testing.assert_allclose(lp2.reshape(logp[:, 4:].shape), logp[:, 4:], rtol=1e-4, atol=1e-4)
+    assert not np.allclose(act[:, 4:], np.asarray(actor.deterministic(a2, obs[:, 4:].reshape(-1, OBS_DIM))).reshape(act[:, 4:].shape))
+    with pytest.raises(PrefMMTInputError, match="do not divide"):
+        sac.make_rollout_fn(env, hidden, 6, 5, groups=4)
+
+
+def test_a_task_builds_only_the_datasets_it_reads(rebuilt, tmp_path):
+    """hopper-medium-replay rebuilds medium-replay + references; medium-expert later adds medium,
+    expert and their stitch, leaving medium-replay as it was (and as an all-at-once build makes it)."""
+    from prefmmt_jax.generate.manifest import Manifest
+    first = api.build("test-rebuild", ["hopper-medium-replay"], tmp_path, progress=False,
+                      env_factory=ENV_FACTORY, bundle_folder=rebuilt["bundles"])
+    assert sorted(first) == ["hopper-medium-replay"]
+    root = first["hopper-medium-replay"]["root"]
+    pieces = Manifest(root).pieces
+    assert {"hopper/medium-replay", "hopper/references", "labels/hopper-medium-replay-v2"} <= set(pieces)
+    for kind in ("medium", "expert", "medium-expert"):
+        assert f"hopper/{kind}" not in pieces
+        assert not os.path.exists(locomotion.dataset_path(root, "hopper", kind))
+    stamp = pieces["hopper/medium-replay"]["finished"]
+    later = api.build("test-rebuild", ["hopper-medium-expert"], tmp_path, progress=False,
+                      env_factory=ENV_FACTORY, bundle_folder=rebuilt["bundles"])
+    pieces = Manifest(root).pieces
+    assert {"hopper/medium", "hopper/expert", "hopper/medium-expert"} <= set(pieces)
+    assert pieces["hopper/medium-replay"]["finished"] == stamp
+    both = _digest(rebuilt["first"])
+    assert _digest(first | later) == both

@@ -236,11 +236,14 @@ def test_short_line_search_keeps_the_trajectories():
 
     def rollout(ls):
         env = make_locomotion("hopper", solver=MjxSolverConfig(ls_iterations=ls))
-        start = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), lanes))
 
         def body(state, action):
             state = jax.vmap(env.step)(state, action)
             return state, state.pipeline_state.qpos
-        return np.asarray(jax.jit(lambda s, a: jax.lax.scan(body, s, a)[1])(start, actions))
+
+        @jax.jit     # the reset inside the program: run op by op, a vmapped MJX reset takes a minute
+        def run(key, a):
+            return jax.lax.scan(body, jax.vmap(env.reset)(jax.random.split(key, lanes)), a)[1]
+        return np.asarray(run(jax.random.PRNGKey(0), actions))
 
     np.testing.assert_array_equal(rollout(8), rollout(None))

@@ -79,7 +79,16 @@ def mjx_rollout_fn(env, policy_fn: PolicyFn, n_episodes: int, n_steps: int) -> C
     hit = _ROLLOUT_CACHE.get(cache_key)
     if hit is not None and hit[0] is env:
         return hit[1]
-    label = f"{type(env).__name__}:{getattr(policy_fn, '__name__', 'policy')}:{n_episodes}x{n_steps}"
+    fn = jax.jit(_rollout(env, policy_fn, n_episodes, n_steps, ""))
+    _ROLLOUT_CACHE[cache_key] = (env, fn)
+    return fn
+
+
+def _rollout(env, policy_fn: PolicyFn, n_episodes: int, n_steps: int, label_prefix: str) -> Callable:
+    """The un-jitted rollout of ``mjx_rollout_fn`` (jit it once, or vmap it and then jit it: a jit
+    inside a vmap would trace the MJX step a second time)."""
+    label = (f"{label_prefix}{type(env).__name__}:{getattr(policy_fn, '__name__', 'policy')}:"
+             f"{n_episodes}x{n_steps}")
 
     def rollout(params, key):
         TRACE_COUNTS[label] += 1          # Python side effect: runs only while tracing
@@ -107,9 +116,7 @@ def mjx_rollout_fn(env, policy_fn: PolicyFn, n_episodes: int, n_steps: int) -> C
         steps, _, ret, length, _, success = jax.lax.while_loop(running, body, carry0)
         return ret, length, (success if has_success else None), steps
 
-    fn = jax.jit(rollout)
-    _ROLLOUT_CACHE[cache_key] = (env, fn)
-    return fn
+    return rollout
 
 
 def mjx_runs_rollout_fn(env, policy_fn: PolicyFn, n_episodes: int, n_steps: int) -> Callable:
@@ -119,7 +126,7 @@ def mjx_runs_rollout_fn(env, policy_fn: PolicyFn, n_episodes: int, n_steps: int)
     hit = _ROLLOUT_CACHE.get(cache_key)
     if hit is not None and hit[0] is env:
         return hit[1]
-    fn = jax.jit(jax.vmap(mjx_rollout_fn(env, policy_fn, n_episodes, n_steps)))
+    fn = jax.jit(jax.vmap(_rollout(env, policy_fn, n_episodes, n_steps, "runs:")))
     _ROLLOUT_CACHE[cache_key] = (env, fn)
     return fn
 

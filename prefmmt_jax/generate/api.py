@@ -82,7 +82,9 @@ def _write_references(root: str, cache_dir, preset_name: str, task: str, entry: 
 def build(preset: str, tasks: Iterable[str], cache_dir=None, progress: bool = True,
           after_piece: Optional[Callable[[str], None]] = None, env_factory: Optional[Callable] = None,
           metaworld_preset=None, mjx_impl: str = "jax", bundle_folder=None) -> Dict[str, Dict]:
-    """Build everything ``tasks`` need under ``<cache_dir>/<preset>``; skip finished pieces.
+    """Build what ``tasks`` need under ``<cache_dir>/<preset>``; skip finished pieces. A locomotion
+    task with its dataset (``hopper-medium-replay``) builds that dataset (+ the references; SAC's
+    presets always make medium-replay), a bare ``hopper`` all four.
 
     ``after_piece(name)`` is called after every piece (done or skipped): the tests use it to
     simulate a kill. ``mjx_impl`` ("jax" | "warp") is the locomotion data's MJX backend (see
@@ -97,9 +99,13 @@ def build(preset: str, tasks: Iterable[str], cache_dir=None, progress: bool = Tr
     parsed = [parse_task(t) for t in tasks]
     results: Dict[str, Dict] = {}
     bases = []
-    for domain, base, _ in parsed:
+    kinds: Dict[str, Optional[set]] = {}    # locomotion base -> its datasets asked for (None: all)
+    for domain, base, kind in parsed:
         if (domain, base) not in bases:
             bases.append((domain, base))
+            kinds[base] = set()
+        if kinds[base] is not None:
+            kinds[base] = None if kind is None else kinds[base] | {kind}
     n_pairs = spec.labels.n_pairs
     loco_ql = spec.labels.locomotion_query_len or LOCOMOTION_QUERY_LEN
     bar = tqdm(bases, desc=f"datasets ({preset})", disable=not progress)
@@ -119,15 +125,16 @@ def build(preset: str, tasks: Iterable[str], cache_dir=None, progress: bool = Tr
                     from prefmmt_jax.generate import behaviour
                     paths = behaviour.rebuild_task(base, spec.locomotion, preset, root, manifest, spec.seed,
                                                    env_factory=env_factory, progress=progress,
-                                                   after_piece=after_piece, bundle_folder=bundle_folder)
+                                                   after_piece=after_piece, bundle_folder=bundle_folder,
+                                                   kinds=kinds[base])
                 else:
                     paths = locomotion.build_task(base, spec.locomotion, preset, root, manifest, spec.seed,
                                                   env_factory=env_factory, progress=progress,
-                                                  after_piece=after_piece, mjx_impl=mjx_impl)
+                                                  after_piece=after_piece, mjx_impl=mjx_impl, kinds=kinds[base])
                 import json
                 with open(paths["references"], "r", encoding="utf-8") as handle:
                     ref_file = _write_references(root, cache_dir, preset, base, json.load(handle))
-                for kind in locomotion.DATASETS:
+                for kind in paths["pieces"]:
                     env_id = locomotion.dataset_id(base, kind)
                     entry = {"hdf5": paths[kind], "env_id": env_id, "task": f"{base}-{kind}", "domain": domain,
                              "root": root, "references": ref_file, "reference_record": paths["references"]}

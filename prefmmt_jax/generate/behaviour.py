@@ -1,9 +1,9 @@
 """Behaviour policies as committed files, and the locomotion datasets rebuilt from them.
 
 Training SAC to expert takes minutes of GPU time per task and is not bit-reproducible across
-machines; its result is small. So the ``paper`` data preset does not train SAC: it rolls out the
-SAC actors stored in ``behaviour_policies/<preset>/<task>.npz`` (+ ``.json``), kilobytes that live
-in the repository. On one device and jax version every rebuild gives the same arrays (their content
+machines; its result is small. So the rebuilding data presets (``paper``, and ``tiny`` of the CPU
+main job) do not train SAC: they roll out the SAC actors stored in
+``behaviour_policies/<preset>/<task>.npz`` (+ ``.json``), kilobytes that live in the repository. On one device and jax version every rebuild gives the same arrays (their content
 hash is in every Table 1 record).
 
 A bundle holds the actors of the SAC checkpoints ``0 .. medium`` and the expert checkpoint of one
@@ -16,8 +16,9 @@ The rebuild:
   * ``medium`` / ``expert``: ``medium_transitions`` / ``expert_transitions`` sampled rows of the
     medium / expert actor; ``medium-expert``: both stitched (D4RL's rule, as ``locomotion``);
   * references: first-episode returns of uniform random actions and of the deterministic expert.
-Every rollout is one compiled function: ``groups`` x ``lanes`` auto-reset lanes, one policy per
-group, ``steps`` steps per lane (one time limit), so a pass makes ``groups * lanes * steps`` rows.
+Every rollout is one compiled function: ``groups`` x ``lanes`` auto-reset lanes in one vmap of the
+env, one policy per group, ``steps`` steps per lane (one time limit), so a pass makes
+``groups * lanes * steps`` rows. A task builds only the datasets it reads (``kinds``).
 """
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ import dataclasses
 import json
 import os
 import pathlib
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, Iterable, List, Optional
 
 import jax
 import jax.numpy as jnp
@@ -148,27 +149,23 @@ class GroupRollout:
     def __init__(self, env, hidden_dims, rebuild: RebuildPreset, episode_length: int):
         self.groups, self.lanes, self.steps = rebuild.groups, rebuild.lanes, rebuild.steps
         self.call_steps = min(rebuild.call_steps, rebuild.steps)
-        reset, rollout = sac.make_rollout_fn(env, tuple(hidden_dims), rebuild.lanes, self.call_steps,
-                                             episode_length)
-        self._reset = jax.jit(jax.vmap(reset))
-        self._rollout = jax.jit(jax.vmap(rollout))
+        self._reset, self._rollout = sac.make_rollout_fn(env, tuple(hidden_dims), rebuild.groups * rebuild.lanes,
+                                                         self.call_steps, episode_length, groups=rebuild.groups)
 
     def _stack(self, actors: List[Dict]):
         return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *actors)
 
-    def _start(self, key):
-        return self._reset(jax.vmap(lambda g: jax.random.fold_in(key, g))(jnp.arange(self.groups)))
-
     def collect(self, actors: List[Dict], modes: List[int], key) -> List[Dict[str, np.ndarray]]:
         """Rows per group (lane after lane), ``lanes * steps`` each."""
         params, mode = self._stack(actors), jnp.asarray(modes, jnp.int32)
-        carry, parts = self._start(key), []
+        carry, parts = self._reset(key), []
         for _ in range(-(-self.steps // self.call_steps)):
             carry, traj = self._rollout(params, carry, mode)
             parts.append(jax.device_get(traj))
         out = []
         for g in range(self.groups):
-            traj = {k: np.concatenate([p[k][g] for p in parts], axis=0)[:self.steps] for k in parts[0]
+            lanes = slice(g * self.lanes, (g + 1) * self.lanes)
+            traj = {k: np.concatenate([p[k][:, lanes] for p in parts], axis=0)[:self.steps] for k in parts[0]
                     if k != "episode_returns"}
             out.append(sac.lanes_to_rows(traj))
         return out
@@ -176,13 +173,7 @@ class GroupRollout:
     def first_episode_returns(self, actors, modes, key, max_steps) -> np.ndarray:
         """[groups, lanes] returns of each lane's first episode."""
         params, mode = self._stack(actors), jnp.asarray(modes, jnp.int32)
-
-        def flat_rollout(p, carry, m):
-            carry, traj = self._rollout(p, carry, m)
-            rets = traj["episode_returns"]                     # [G, T, L]
-            return carry, {"episode_returns": jnp.moveaxis(rets, 1, 0).reshape(rets.shape[1], -1)}
-
-        rets = sac.run_first_episodes(flat_rollout, params, self._start(key), mode, max_steps)
+        rets = sac.run_first_episodes(self._rollout, params, self._reset(key), mode, max_steps)
         return np.asarray(rets).reshape(self.groups, self.lanes)
 
 
@@ -192,9 +183,11 @@ def _concat(parts: List[Dict[str, np.ndarray]]) -> Dict[str, np.ndarray]:
 
 def rebuild_task(task: str, preset: LocomotionPreset, preset_name: str, root: str, manifest, seed: int,
                  env_factory: Optional[Callable] = None, progress: bool = True,
-                 after_piece: Optional[Callable[[str], None]] = None, bundle_folder=None) -> Dict[str, str]:
-    """The four datasets + references of ``task`` from its bundle (no SAC); same layout and keys
-    as ``locomotion.build_task``. Pieces are hashed on the bundle's file digest and the preset."""
+                 after_piece: Optional[Callable[[str], None]] = None, bundle_folder=None,
+                 kinds: Optional[Iterable[str]] = None) -> Dict[str, str]:
+    """The datasets ``kinds`` (None: all four) + references of ``task`` from its bundle (no SAC);
+    same layout and keys as ``locomotion.build_task``. Pieces are hashed on the bundle's file digest
+    and the preset."""
     rb = preset.rebuild
     bundle = load_bundle(task, bundle_folder if bundle_folder is not None else preset_bundle_folder(preset_name))
     meta = bundle.meta
@@ -257,11 +250,15 @@ def rebuild_task(task: str, preset: LocomotionPreset, preset_name: str, root: st
         write_d4rl_hdf5(paths["medium-replay"], locomotion.to_d4rl(rows), attrs)
         return {"rows": int(rows["rewards"].shape[0])}
 
-    manifest.run(f"{task}/medium-replay", recipe_hash("medium-replay", h_src), [paths["medium-replay"]], build_mr)
-    done(f"{task}/medium-replay")
+    need = locomotion.needed_datasets(kinds)
+    if "medium-replay" in need:
+        manifest.run(f"{task}/medium-replay", recipe_hash("medium-replay", h_src), [paths["medium-replay"]], build_mr)
+        done(f"{task}/medium-replay")
 
     for kind, index, n, key in (("medium", m, preset.medium_transitions, med_key),
                                 ("expert", e, preset.expert_transitions, exp_key)):
+        if kind not in need:
+            continue
         def build(kind=kind, index=index, n=n, key=key):
             rows = passes([(index, sac.MODE_SAMPLE)], key, n)
             rets = locomotion.episode_returns(rows)
@@ -283,10 +280,11 @@ def rebuild_task(task: str, preset: LocomotionPreset, preset_name: str, root: st
         attrs.update(cap=preset.medium_expert_max, bundle_sha256=bundle.digest)
         write_d4rl_hdf5(paths["medium-expert"], rows, attrs)
 
-    manifest.run(f"{task}/medium-expert", recipe_hash("medium-expert", h_src, preset.medium_transitions,
-                                                      preset.expert_transitions, preset.medium_expert_max),
-                 [paths["medium-expert"]], build_me)
-    done(f"{task}/medium-expert")
+    if "medium-expert" in need:
+        manifest.run(f"{task}/medium-expert", recipe_hash("medium-expert", h_src, preset.medium_transitions,
+                                                          preset.expert_transitions, preset.medium_expert_max),
+                     [paths["medium-expert"]], build_me)
+        done(f"{task}/medium-expert")
 
     ref_path = os.path.join(root, "references", f"{task}.json")
 
@@ -306,8 +304,8 @@ def rebuild_task(task: str, preset: LocomotionPreset, preset_name: str, root: st
     manifest.run(f"{task}/references", recipe_hash("references", h_src, preset.reference_episodes),
                  [ref_path], build_refs)
     done(f"{task}/references")
-    pieces = {kind: f"{task}/{kind}" for kind in locomotion.DATASETS}
-    return paths | {"references": ref_path, "pieces": pieces}
+    pieces = {kind: f"{task}/{kind}" for kind in need}
+    return {kind: paths[kind] for kind in need} | {"references": ref_path, "pieces": pieces}
 
 
 # ----------------------------------------------------------------------------- CLI

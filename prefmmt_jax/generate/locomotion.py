@@ -22,7 +22,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, Iterable, List, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -37,6 +37,20 @@ from prefmmt_jax.rl import sac
 
 TASKS = ("hopper", "walker2d")
 DATASETS = ("medium-replay", "medium", "expert", "medium-expert")
+
+
+def needed_datasets(kinds: Optional[Iterable[str]] = None) -> Tuple[str, ...]:
+    """The datasets to build for ``kinds`` (None: all four), in build order: ``medium-expert`` is
+    stitched from ``medium`` and ``expert``."""
+    if kinds is None:
+        return DATASETS
+    want = set(kinds)
+    unknown = sorted(want - set(DATASETS))
+    if unknown:
+        raise PrefMMTInputError(f"unknown dataset {unknown[0]!r}", field="dataset", expected=f"one of {DATASETS}")
+    if "medium-expert" in want:
+        want |= {"medium", "expert"}
+    return tuple(k for k in DATASETS if k in want)
 
 _COMPILED: Dict = {}   # (task, static settings) -> compiled functions, so reruns in one process reuse them
 
@@ -228,8 +242,10 @@ def train_behaviour_sac(task: str, preset: LocomotionPreset, root: str, seed: in
 
 def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str, manifest, seed: int,
                env_factory: Optional[Callable] = None, progress: bool = True,
-               after_piece: Optional[Callable[[str], None]] = None, mjx_impl: str = "jax") -> Dict[str, str]:
-    """All four datasets + references of one task, piece by piece through ``manifest``.
+               after_piece: Optional[Callable[[str], None]] = None, mjx_impl: str = "jax",
+               kinds: Optional[Iterable[str]] = None) -> Dict[str, str]:
+    """The datasets ``kinds`` (None: all four; ``medium-replay`` comes with SAC in any case) +
+    references of one task, piece by piece through ``manifest``.
 
     ``mjx_impl="warp"`` simulates on MJX's Warp backend (warp-lang needed; faster on a GPU). The
     backend is part of the recipe (a rebuild under the other one replaces the files) and of every
@@ -297,8 +313,11 @@ def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str,
             return {"mean_episode_return": float(rets.mean()), "n_episodes": int(len(rets))}
         return build
 
+    need = set(needed_datasets(kinds)) | {"medium-replay"}
     for kind, index, n, rkey in (("medium", summary["medium_index"], preset.medium_transitions, med_key),
                                  ("expert", summary["expert_index"], preset.expert_transitions, exp_key)):
+        if kind not in need:
+            continue
         manifest.run(f"{task}/{kind}", recipe_hash(kind, h_sac, n, preset.rollout_envs),
                      [dataset_path(root, task, kind)], build_rollout(kind, index, n, rkey))
         done(f"{task}/{kind}")
@@ -314,10 +333,11 @@ def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str,
         attrs.update(cap=preset.medium_expert_max, quality_note=preset.policy_quality_note)
         write_d4rl_hdf5(me_path, rows, attrs)
 
-    manifest.run(f"{task}/medium-expert", recipe_hash("medium-expert", h_sac, preset.medium_transitions,
-                                                      preset.expert_transitions, preset.medium_expert_max),
-                 [me_path], build_me)
-    done(f"{task}/medium-expert")
+    if "medium-expert" in need:
+        manifest.run(f"{task}/medium-expert", recipe_hash("medium-expert", h_sac, preset.medium_transitions,
+                                                          preset.expert_transitions, preset.medium_expert_max),
+                     [me_path], build_me)
+        done(f"{task}/medium-expert")
 
     ref_path = os.path.join(root, "references", f"{task}.json")
 
@@ -344,5 +364,6 @@ def build_task(task: str, preset: LocomotionPreset, preset_name: str, root: str,
     manifest.run(f"{task}/references", recipe_hash("references", h_sac, preset.reference_episodes),
                  [ref_path], build_refs)
     done(f"{task}/references")
-    pieces = {kind: f"{task}/{kind}" for kind in DATASETS} | {"medium-replay": f"{task}/sac+medium-replay"}
-    return {kind: dataset_path(root, task, kind) for kind in DATASETS} | {"references": ref_path, "pieces": pieces}
+    built = [kind for kind in DATASETS if kind in need]
+    pieces = {kind: f"{task}/{kind}" for kind in built} | {"medium-replay": f"{task}/sac+medium-replay"}
+    return {kind: dataset_path(root, task, kind) for kind in built} | {"references": ref_path, "pieces": pieces}

@@ -2,9 +2,11 @@
 
 ``full`` follows D4RL's sizes (1M medium / expert, medium-replay = SAC's buffer up to the medium
 checkpoint, medium-expert = both stitched, capped at 2M) and is meant for a GPU.
-``tiny`` builds hopper + walker2d + 4 MetaWorld tasks on 2 CPU cores in a few minutes: SAC runs
-only briefly, so its "expert" is the last checkpoint of a short run and "medium" an earlier one
-(their quality gap is measured and recorded in every file's attrs; ``policy_quality_note``).
+``tiny`` builds hopper + walker2d + 4 MetaWorld tasks on 2 CPU cores in a few minutes, its
+locomotion data rolled out from the committed actors of a short SAC run (``rebuild``), so its
+"expert" is the last checkpoint of that run and "medium" an earlier one (their quality gap is
+measured and recorded in every file's attrs; ``policy_quality_note``). ``paper`` = ``full``'s sizes,
+rebuilt the same way from a full-length run.
 ``test`` is smaller still, for the test suite.
 """
 from __future__ import annotations
@@ -128,17 +130,20 @@ PRESETS: Dict[str, Preset] = {
     "tiny": Preset(
         name="tiny",
         locomotion=LocomotionPreset(
-            sac=SACConfig(n_envs=8, buffer_rows=3_000, batch_size=128, hidden_dims=(64, 64),
+            # the SAC run of the committed bundles (behaviour_policies/tiny/, 72k transitions, a few
+            # CPU minutes per task); building the data replays its actors (``rebuild``), no SAC
+            sac=SACConfig(n_envs=8, buffer_rows=9_000, batch_size=128, hidden_dims=(64, 64),
                           steps_per_chunk=250, updates_per_step=4, random_steps=100,
                           learning_starts=1_000),
             sac_hparams=SACHparams(actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3),
-            # every rollout (eval, data, references) uses 8 lanes: one compiled function
-            n_chunks=12, checkpoint_every=2, eval_episodes=8, rollout_envs=8,
+            n_chunks=36, checkpoint_every=3, eval_episodes=8, rollout_envs=8,
             medium_transitions=16_000, expert_transitions=16_000, medium_expert_max=32_000,
-            reference_episodes=8,
-            policy_quality_note="tiny CPU preset: SAC ran only 24k transitions, so 'expert' is the "
-                                "last checkpoint of a short run and 'medium' the checkpoint closest "
-                                "to 1/3 of its return -- different training stages, not D4RL quality"),
+            # 6 lanes x 1000 steps = the 6000 SAC transitions between two checkpoints; 3 policies a pass
+            rebuild=RebuildPreset(groups=3, lanes=6, steps=1000, call_steps=100), reference_episodes=12,
+            policy_quality_note="tiny CPU preset: rebuilt from the committed actors of a 72k-transition SAC "
+                                "run, so 'expert' is the last checkpoint of a short run and 'medium' the "
+                                "checkpoint closest to 1/3 of its return -- different training stages, "
+                                "not D4RL quality"),
         metaworld=MetaWorldPreset(episodes_per_level=4, n_envs=4, reference_episodes=4),
         labels=LabelPreset(n_pairs=1000),
     ),

@@ -27,7 +27,7 @@ class RolloutCarry:
 
 
 def make_rollout_fn(env: Env, hidden_dims: Tuple[int, ...], n_envs: int, n_steps: int,
-                    episode_length: Optional[int] = None):
+                    episode_length: Optional[int] = None, groups: Optional[int] = None):
     """Returns ``(reset, rollout)``.
 
     ``reset(key) -> RolloutCarry``; ``rollout(actor_params, carry, mode) -> (carry, traj)`` runs
@@ -36,9 +36,30 @@ def make_rollout_fn(env: Env, hidden_dims: Tuple[int, ...], n_envs: int, n_steps
     (tanh(mean), evaluation) or ``MODE_UNIFORM`` (uniform random actions). ``traj`` holds
     [n_steps, n_envs] arrays: observations, actions, rewards, next_observations, terminals,
     timeouts, log_probs, qpos, qvel, and ``episode_returns`` (the return of an episode at the row
-    where it ended, else NaN)."""
+    where it ended, else NaN).
+
+    With ``groups`` (G, dividing ``n_envs``), ``actor_params`` leaves carry a leading [G] axis and
+    ``mode`` is [G]: lane ``i`` runs group ``i // (n_envs // G)``'s policy. The policies of a batch
+    share one vmap of the env (one program, traced once), not a vmap of vmapped envs."""
     actor = TanhGaussianPolicy(hidden_dims=tuple(hidden_dims), action_dim=env.action_size)
     benv = VmapWrapper(AutoReset(EpisodeLimit(env, episode_length)), batch_size=n_envs)
+    if groups is not None and (groups < 1 or n_envs % groups):
+        raise PrefMMTInputError(f"{groups} groups do not divide {n_envs} lanes", field="groups",
+                                expected=f"a divisor of {n_envs}")
+
+    def act(params, mode, obs, key):
+        sampled, logp = behaviour_action(actor, params, obs, key, mode == MODE_UNIFORM)
+        det = actor.deterministic(params, obs)
+        is_det = mode == MODE_DETERMINISTIC
+        return (jnp.where(is_det, det, sampled),
+                jnp.where(is_det, actor.log_prob(params, obs, det), logp))
+
+    def lane_actions(params, mode, obs, key):
+        if groups is None:
+            return act(params, mode, obs, key)
+        per_group = obs.reshape((groups, n_envs // groups) + obs.shape[1:])
+        a, logp = jax.vmap(act)(params, mode, per_group, jax.random.split(key, groups))
+        return a.reshape((n_envs,) + a.shape[2:]), logp.reshape(n_envs)
 
     def reset(key):
         return RolloutCarry(benv.reset(key), jnp.zeros((n_envs,), jnp.float32), jax.random.fold_in(key, 1))
@@ -46,16 +67,12 @@ def make_rollout_fn(env: Env, hidden_dims: Tuple[int, ...], n_envs: int, n_steps
     def one_step(params, mode, carry: RolloutCarry, _):
         rng, act_key = jax.random.split(carry.rng)
         es = carry.env_state
-        act, logp = behaviour_action(actor, params, es.obs, act_key, mode == MODE_UNIFORM)
-        det = actor.deterministic(params, es.obs)
-        is_det = mode == MODE_DETERMINISTIC
-        act = jnp.where(is_det, det, act)
-        logp = jnp.where(is_det, actor.log_prob(params, es.obs, det), logp)
-        nxt = benv.step(es, act)
+        action, logp = lane_actions(params, mode, es.obs, act_key)
+        nxt = benv.step(es, action)
         qpos, qvel = lane_physics(es)
         ended = jnp.logical_or(nxt.done > 0, nxt.truncated > 0)
         ep_ret = carry.episode_return + nxt.reward
-        row = {"observations": es.obs, "actions": act, "rewards": nxt.reward,
+        row = {"observations": es.obs, "actions": action, "rewards": nxt.reward,
                "next_observations": nxt.info["final_obs"], "terminals": nxt.done > 0,
                "timeouts": nxt.truncated > 0, "log_probs": logp, "qpos": qpos, "qvel": qvel,
                "episode_returns": jnp.where(ended, ep_ret, jnp.nan)}
@@ -124,14 +141,14 @@ def make_evaluator(env: Env, config: SACConfig, n_episodes: int, key: jax.Array,
     return evaluate
 
 
-def run_first_episodes(rollout, actor_params, carry, mode: int, max_steps: int) -> np.ndarray:
+def run_first_episodes(rollout, actor_params, carry, mode, max_steps: int) -> np.ndarray:
     """Per lane, the return of its first finished episode: calls the compiled ``rollout`` chunk
     until every lane has ended one, at most ``max_steps`` steps. Same numbers as one rollout of
     ``max_steps`` steps (the carry threads the RNG), without simulating past the last end."""
     first = None
     steps = 0
     while steps < max_steps:
-        carry, traj = rollout(actor_params, carry, jnp.int32(mode))
+        carry, traj = rollout(actor_params, carry, jnp.asarray(mode, jnp.int32))
         rets = np.asarray(traj["episode_returns"])[:max_steps - steps]
         steps += rets.shape[0]
         ended = ~np.isnan(rets)
