@@ -144,7 +144,8 @@ def make_evaluator(env: Env, config: SACConfig, n_episodes: int, key: jax.Array,
 def run_first_episodes(rollout, actor_params, carry, mode, max_steps: int) -> np.ndarray:
     """Per lane, the return of its first finished episode: calls the compiled ``rollout`` chunk
     until every lane has ended one, at most ``max_steps`` steps. Same numbers as one rollout of
-    ``max_steps`` steps (the carry threads the RNG), without simulating past the last end."""
+    ``max_steps`` steps (the carry threads the RNG), without simulating past the last end.
+    ``mode``: one policy mode, or one per group of a grouped rollout."""
     first = None
     steps = 0
     while steps < max_steps:
