@@ -3,8 +3,9 @@
 Training SAC to expert takes minutes of GPU time per task and is not bit-reproducible across
 machines; its result is small. So the rebuilding data presets (``paper``, and ``tiny`` of the CPU
 main job) do not train SAC: they roll out the SAC actors stored in
-``behaviour_policies/<preset>/<task>.npz`` (+ ``.json``), kilobytes that live in the repository. On one device and jax version every rebuild gives the same arrays (their content
-hash is in every Table 1 record).
+``behaviour_policies/<preset>/<task>.npz`` (+ ``.json``), kilobytes that live in the repository.
+On one device and jax version every rebuild gives the same arrays (their content hash is in every
+Table 1 record).
 
 A bundle holds the actors of the SAC checkpoints ``0 .. medium`` and the expert checkpoint of one
 SAC run at the preset's SAC settings (``export_bundle``), with every checkpoint's evaluation.
