@@ -34,18 +34,22 @@ def test_bootstrap_ci_brackets_the_iqm_and_shrinks_with_agreeing_seeds():
 def test_summary_counts_runs_compares_with_the_paper_and_flags_mixed_data():
     recs = [_rec("hopper-medium-replay", "PrefMMT", s, 80.0 + s) for s in range(5)]
     recs += [_rec("hopper-medium-replay", "MR", 0, 30.0, data_hash="h2",
-                  heldout={"synthetic": {"accuracy": 0.8}, "scripted": {"accuracy": 0.6}})]
+                  heldout={"synthetic": {"accuracy": 0.5, "decisive_accuracy": 0.8},
+                           "scripted": {"accuracy": 0.4, "decisive_accuracy": 0.6}}),
+             _rec("hopper-medium-replay", "MR", 1, 31.0, data_hash="h2",   # no decisive pair: skipped
+                  heldout={"synthetic": {"accuracy": 0.5, "decisive_accuracy": None},
+                           "scripted": {"accuracy": 0.4, "decisive_accuracy": 0.7}})]
     summary = measured.summarise(recs)
-    assert summary["runs_measured"] == 6 and summary["runs_in_table"] == 480
+    assert summary["runs_measured"] == 7 and summary["runs_in_table"] == 480
     row = summary["rows"][0]
     assert row["data_hashes"] == ["h1", "h2"]
     assert row["cells"]["PrefMMT"]["paper"] == [84.40, 2.45]
     assert row["cells"]["PrefMMT"]["scores"] == [80.0, 81.0, 82.0, 83.0, 84.0]
-    assert summary["agreement"] == [{"task": "hopper-medium-replay", "method": "MR", "n": 1,
-                                     "accuracy": {"scripted": 0.6, "synthetic": 0.8}}]
+    assert summary["agreement"] == [{"task": "hopper-medium-replay", "method": "MR", "n": 2,
+                                     "accuracy": {"scripted": pytest.approx(0.65), "synthetic": 0.8}}]
     assert summary["aggregates"] == {}                          # one row: no IQM yet
     md = measured.render_markdown(summary)
-    assert "6 of 480" in md and "82.00 ± 1.41 (n=5)" in md and "30.00 (n=1)" in md and "2 data hashes" in md
+    assert "7 of 480" in md and "82.00 ± 1.41 (n=5)" in md and "30.50 ± 0.50 (n=2)" in md and "2 data hashes" in md
 
 
 def test_a_domain_with_three_complete_rows_gets_an_iqm_per_column():

@@ -497,10 +497,10 @@ def test_quick_like_run_with_real_components(tmp_path):
     assert sorted((r.method, r.seed) for r in records) == sorted(
         (m, s) for m in ("IQL", "MR", "PrefMMT", "CPL") for s in (0, 1))
     assert calls == {"load": 1, "train_reward": 2, "relabel": 2, "iql": 1, "cpl": 1, "analyze": 1}
-    # the analysis: both reward models x 2 seeds against the labels and PT's scripted teacher, on the
-    # 20 pairs outside the training pool; Fig. 4 for PrefMMT
+    # the analysis: both reward models x 2 seeds against the data's two teachers (the trained-on one
+    # first), on the 20 pairs outside the training pool; Fig. 4 for PrefMMT
     rep = json.loads((tmp_path / "results" / "analysis" / "drawer-open" / "preferences.json").read_text())
-    assert list(rep["teachers"]) == ["labels", "scripted"] and rep["teachers"]["labels"]["n_pairs"] == 20
+    assert list(rep["teachers"]) == ["scripted", "inverted"] and rep["teachers"]["scripted"]["n_pairs"] == 20
     assert sorted(rep["models"]) == ["MR", "PrefMMT"] and sorted(rep["models"]["MR"]["seeds"]) == ["0", "1"]
     assert rep["models"]["PrefMMT"]["summary"]["scripted"]["n_seeds"] == 2 and list(rep["attention"]) == ["PrefMMT"]
     assert (tmp_path / "results" / "analysis" / "drawer-open" / "attention_PrefMMT_0.png").is_file()
@@ -510,10 +510,14 @@ def test_quick_like_run_with_real_components(tmp_path):
         assert r.extra["stage_seconds"]["data"] == 0.5 and r.extra["stage_seconds"]["train_program"] > 0
         if r.method in ("MR", "PrefMMT"):
             assert r.extra["stage_seconds"]["reward_training"] > 0 and r.extra["stage_seconds"]["relabel"] > 0
-            held = r.extra["reward_model"]["heldout"]
-            assert set(held) == {"scripted", "inverted"}
-            assert held["scripted"]["n_pairs"] == held["inverted"]["n_pairs"] == 2   # the held-out pairs
-            np.testing.assert_allclose(held["scripted"]["accuracy"] + held["inverted"]["accuracy"], 1.0)
+            held = r.extra["reward_model"]["heldout"]      # quoted from the analysis: unseen pairs
+            assert set(held) == {"scripted", "inverted"} and held["scripted"]["n"] == held["inverted"]["n"] == 20
+            analysed = rep["models"][r.method]["seeds"][str(r.seed)]
+            for t in held:
+                assert held[t] == {k: analysed[t][k] for k in held[t]}
+            assert "not used in training" in r.extra["reward_model"]["heldout_pairs"]
+            np.testing.assert_allclose(held["scripted"]["decisive_accuracy"] + held["inverted"]["decisive_accuracy"],
+                                       1.0)
     for r in records:
         assert [s for s, _ in r.history] == [10, 20]
         assert 0.0 <= r.score <= 100.0 and r.score == r.history[-1][1]
@@ -559,7 +563,7 @@ def test_a_metaworld_row_trains_on_labels_of_ones_own(tmp_path, monkeypatch):
     """--labels_dir with <task>.npz (e.g. prefmmt-label export) replaces a generated row's teacher;
     PT's scripted teacher of the same pairs is kept for the agreement report."""
     from prefmmt_jax.data.d4rl import write_d4rl_hdf5
-    from prefmmt_jax.data.labels import PreferenceLabels, load_labels, save_labels
+    from prefmmt_jax.data.labels import PreferenceLabels, save_labels
     from prefmmt_jax.generate import api
     from prefmmt_jax.table1 import stages as real
 

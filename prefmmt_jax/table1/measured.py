@@ -59,6 +59,12 @@ def _fmt(values) -> str:
     return f"{v.mean():.2f} ± {v.std():.2f} (n={v.size})" if v.size > 1 else f"{v.mean():.2f} (n=1)"
 
 
+def _nanmean(values) -> float:
+    """Mean of the finite values (None = no decisive pair), NaN when there is none."""
+    x = np.asarray([np.nan if v is None else v for v in values], np.float64)
+    return float(np.mean(x[np.isfinite(x)])) if np.isfinite(x).any() else float("nan")
+
+
 def summarise(records: list[ResultRecord]) -> dict:
     """Everything the page shows, as JSON-able data."""
     cells = _by_cell(records)
@@ -78,9 +84,9 @@ def summarise(records: list[ResultRecord]) -> dict:
         for m in REWARD_MODEL_METHODS:
             held = [r.extra.get("reward_model", {}).get("heldout", {}) for r in per_method[m].values()]
             held = [h for h in held if h]
-            if held:
+            if held:     # accuracy on the pairs the teacher did not call a tie (training's eval_acc)
                 agreement.append({"task": task, "method": m, "n": len(held),
-                                  "accuracy": {t: float(np.mean([h[t]["accuracy"] for h in held if t in h]))
+                                  "accuracy": {t: _nanmean([h[t].get("decisive_accuracy") for h in held if t in h])
                                                for t in sorted(held[0])}})
         for m, seeds in per_method.items():
             for r in seeds.values():

@@ -50,9 +50,10 @@ class Stages:
     oracle_rewards(cfg, data) -> float32 [N]        (task reward, IQL's own normalisation)
     train_iql(cfg, data, rewards [R, N], seeds [R], names [R]) -> list[RunResult] (one program)
     train_cpl(cfg, data, queries, seeds) -> list[RunResult]
-    reward_info(ckpt_dir) -> dict                  (held-out agreement etc. for the record; optional)
+    reward_info(ckpt_dir) -> dict                  (best epoch, training time for the record; optional)
     analyze_rewards(cfg, data, queries, {method: {seed: ckpt_dir}}, log) -> report   (optional: the
-        reward models' agreement with the teachers, ``prefmmt_jax.analysis``; None skips it)
+        reward models' agreement with the teachers, ``prefmmt_jax.analysis``, whose per-seed
+        metrics the records quote as ``reward_model.heldout``; None skips it)
     """
     load_task: Callable
     select_queries: Callable
@@ -64,6 +65,16 @@ class Stages:
     train_cpl: Callable
     reward_info: Callable = lambda ckpt_dir: {}
     analyze_rewards: Callable | None = None
+
+
+# what a record quotes of the analysis, per teacher (``analysis.preferences.preference_metrics``)
+HELDOUT_KEYS = ("accuracy", "decisive_accuracy", "n_decisive", "n", "cor")
+
+
+def heldout_of(report: dict, method: str, seed: int) -> dict:
+    """{teacher: {HELDOUT_KEYS}} of one reward model in an analysis report, {} if it has none."""
+    entry = report.get("models", {}).get(method, {}).get("seeds", {}).get(str(seed)) or {}
+    return {t: {k: m.get(k) for k in HELDOUT_KEYS} for t, m in entry.items()}
 
 
 def results_path(cfg: Table1Config) -> pathlib.Path:
@@ -192,7 +203,11 @@ def run_task(cfg: Table1Config, stages: Stages, spec: TaskSpec, todo: Sequence[t
         for method in [m for m in cfg.methods if m in REWARD_MODEL_METHODS]:
             dirs = {s: checkpoint_dir(cfg, spec.name, method, s, data.info.get("data_hash")) for s in cfg.seeds}
             ready[method] = {s: d for s, d in dirs.items() if stages.checkpoint_ready(d)}
-        stages.analyze_rewards(cfg, data, queries, ready, log=log)
+        report = stages.analyze_rewards(cfg, data, queries, ready, log=log) or {}
+        for (method, seed), info in reward_infos.items():     # the records quote the analysis
+            held = heldout_of(report, method, seed)
+            if held:
+                info.update(heldout=held, heldout_pairs=report.get("pairs"))
     oracle_seeds = [s for m, s in todo if m == ORACLE]
     if oracle_seeds:
         oracle = np.asarray(stages.oracle_rewards(cfg, data), dtype=np.float32)

@@ -66,7 +66,6 @@ def load_task(cfg: Table1Config, spec: TaskSpec) -> TaskData:
         info["teacher"] = teacher
         # every teacher's labels of the same pairs: held-out agreement is reported against each
         info["teacher_labels"] = {t: labels_mod.load_labels(v["npz"]) for t, v in sorted(teachers.items())}
-        info["label_files"] = {name: entry["npz"] for name, entry in teachers.items()}   # every teacher, same pairs
         info.update(hdf5=str(paths["hdf5"]), reference_path=paths.get("references"),
                     reference_source="ours" if paths.get("references") else "d4rl")
         own = _own_labels(cfg, spec)
@@ -78,7 +77,6 @@ def load_task(cfg: Table1Config, spec: TaskSpec) -> TaskData:
                                                                    own.query_len), query_len=own.query_len)
             labels, info["teacher"] = own, "labels_dir"
             info["teacher_labels"] = {"labels_dir": own, "scripted": scripted}
-            info.pop("label_files")
     info["data_hash"] = content_hash.task_data_digest(raw, info.get("teacher_labels", {source: labels}))
     qdata = d4rl.qlearning_dataset(raw, max_episode_steps=spec.horizon)
     qdata = {k: v for k, v in qdata.items() if isinstance(v, np.ndarray)}
@@ -122,7 +120,7 @@ def _pairs(cfg, data, labels):
 def train_reward(cfg: Table1Config, data: TaskData, queries, method: str, seeds: Sequence[int],
                  ckpt_dirs: Sequence[pathlib.Path]) -> None:
     """Train ``method`` for all ``seeds`` in one vmapped program; save each seed's best params."""
-    from prefmmt_jax import models, training
+    from prefmmt_jax import training
 
     train_labels, held_labels = queries
     query_len = _query_len(cfg, data)
@@ -137,14 +135,12 @@ def train_reward(cfg: Table1Config, data: TaskData, queries, method: str, seeds:
     result = training.fit_many_seeds(model_cfg, train_cfg, hparams, train_pairs, held_pairs,
                                      seeds=tuple(int(s) for s in seeds), progress=True)
     seconds = round(time.perf_counter() - t0, 2)
-    agreement = heldout_agreement(cfg, data, result, queries)
     for i, (seed, path) in enumerate(zip(seeds, ckpt_dirs)):
         params = jax.tree_util.tree_map(lambda x: np.asarray(x[i]), result.best_params)
         info = {"task": data.spec.name, "method": method, "seed": int(seed), "source": data.source,
                 "best_epoch": int(np.asarray(result.best_epoch)[i]),
                 "best_loss": float(np.asarray(result.best_loss)[i]),
                 "n_train_pairs": len(train_labels), "n_heldout_pairs": len(held_labels),
-                "heldout": {t: {k: v[i] for k, v in m.items()} for t, m in agreement.items()},
                 "data_hash": data.info.get("data_hash"), "train_seconds": seconds,
                 "seeds_in_program": len(seeds)}
         training.save_reward_model(str(path), model_cfg, params, data.obs_dim, data.act_dim,
@@ -158,37 +154,11 @@ def reward_model_config(cfg: Table1Config, method: str):
     return models.get_config(method, preset=cfg.model_preset)
 
 
-def heldout_agreement(cfg: Table1Config, data: TaskData, result, queries) -> dict:
-    """{teacher: {"accuracy", "loss", "n_pairs", "n_ties": [R]}} of each seed's best params on the
-    held-out pairs, labelled by every teacher the data have (the synthetic one trained the models).
-    Accuracy is over the pairs the teacher did not call a tie."""
-    from prefmmt_jax.data.labels import select_queries as select
-    from prefmmt_jax.training.trainer import evaluate_params_many, prepare_pairs
-
-    _, held = queries
-    if not len(held):
-        return {}
-    out = {}
-    teachers = data.info.get("teacher_labels") or {data.info.get("teacher", data.source): data.labels}
-    for teacher, labels in teachers.items():
-        _, t_held = select(labels, num_query=min(cfg.num_query, len(labels)), rule=QUERY_RULE)
-        if not (np.array_equal(t_held.indices_1, held.indices_1) and np.array_equal(t_held.indices_2, held.indices_2)):
-            raise PrefMMTInputError(f"the {teacher} teacher labels other pairs", field="labels",
-                                    expected="every teacher on the same query pairs")
-        pairs = _pairs(cfg, data, t_held)
-        metrics = evaluate_params_many(result.best_params, result.state, prepare_pairs(pairs))
-        out[teacher] = {"accuracy": [float(x) for x in np.asarray(metrics["accuracy"])],
-                        "loss": [float(x) for x in np.asarray(metrics["loss"])],
-                        "n_pairs": [int(x) for x in np.asarray(metrics["n_pairs"])],
-                        "n_ties": [int(x) for x in np.asarray(metrics["n_ties"])]}
-    return out
-
-
 def reward_info(path: pathlib.Path) -> dict:
     """What a reward checkpoint's ``meta.json`` says of its training (held-out agreement, time)."""
     meta = json.loads((pathlib.Path(path) / "meta.json").read_text())
     info = meta.get("info", {})
-    return {k: info[k] for k in ("heldout", "best_epoch", "train_seconds", "seeds_in_program") if k in info}
+    return {k: info[k] for k in ("best_epoch", "train_seconds", "seeds_in_program") if k in info}
 
 
 def checkpoint_ready(path: pathlib.Path) -> bool:
@@ -450,7 +420,6 @@ def analyze_rewards(cfg: Table1Config, data: TaskData, queries, ckpt_dirs: dict,
     pairs); D4RL: PT's human labels and PT's scripted teacher on the same pairs."""
     from prefmmt_jax.analysis import agreement, attention, report
     from prefmmt_jax.data import d4rl
-    from prefmmt_jax.data.labels import load_labels
     from prefmmt_jax.table1.runner import reward_fingerprint
     from prefmmt_jax.training import load_reward_model
 
@@ -458,9 +427,8 @@ def analyze_rewards(cfg: Table1Config, data: TaskData, queries, ckpt_dirs: dict,
               for m, by_seed in ckpt_dirs.items() if by_seed}
     if not models:
         return {}
-    if data.info.get("label_files"):
-        teachers = {name: load_labels(path) for name, path in sorted(data.info["label_files"].items())}
-        teachers = dict(sorted(teachers.items(), key=lambda kv: kv[0] != GENERATED_TEACHER))
+    if data.info.get("teacher_labels"):      # every teacher of the data, the trained-on one first
+        teachers = dict(sorted(data.info["teacher_labels"].items(), key=lambda kv: kv[0] != data.info.get("teacher")))
     else:
         tie = "half" if data.spec.domain == "antmaze" else "segment1"      # PT's label_type per domain
         teachers = agreement.teachers_for([data.labels], data.dataset, scripted_tie=tie)
