@@ -224,3 +224,244 @@ def test_synthetic_teacher_prefers_progress():
     assert s[0] == pytest.approx(8.0)                                  # two cells closer
     s_still = maze_progress_scores(np.zeros((10, 2)), rewards, np.asarray([0]), 10, maze, target)
     assert s_still[0] == pytest.approx(0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# Bundle presets: the goal reacher read from a committed bundle instead of trained SAC
+# --------------------------------------------------------------------------------------------
+
+BUNDLE_TASK = "antmaze-medium-play"
+BUNDLE_CLI = "python -m prefmmt_jax.generate.antmaze_policy"
+
+
+def _checkpoint(folder, preset, seed, index=1):
+    """A SAC checkpoint as ``rl.sac.save_agent`` writes it (msgpack + record), of an untrained
+    agent with ``preset``'s network and SAC settings."""
+    import dataclasses
+    import types
+
+    from prefmmt_jax.rl.networks import DoubleCritic, TanhGaussianPolicy
+    from prefmmt_jax.rl.sac import save_agent
+
+    hidden = preset.sac.hidden_dims
+    key = jax.random.PRNGKey(seed)
+    critic = DoubleCritic(hidden_dims=hidden).init_params(key, 29, 8)
+    agent = types.SimpleNamespace(actor_params=TanhGaussianPolicy(hidden_dims=hidden, action_dim=8).init_params(key, 29),
+                                  critic_params=critic, target_critic_params=critic, log_alpha=jnp.zeros(()))
+    os.makedirs(folder, exist_ok=True)
+    path = os.path.join(folder, f"ckpt_{index:04d}.msgpack")
+    save_agent(path, agent, {"index": index, "env_steps": 40, "transitions": 80, "updates": 40,
+                             "eval_return": 1.0 + seed, "eval_returns": [1.0 + seed], "path": path,
+                             "train_seconds": 3.5, "config": preset.sac.to_dict(),
+                             "hparams": {k: float(v) for k, v in dataclasses.asdict(preset.sac_hparams).items()}})
+    return path, agent.actor_params
+
+
+def _export(capsys, checkpoint, out, preset="test-bundle"):
+    from prefmmt_jax.generate import antmaze_policy
+
+    code = antmaze_policy.main(["export", "--checkpoint", checkpoint, "--preset", preset, "--out", str(out)])
+    return code, capsys.readouterr()
+
+
+def _data_digest(out):
+    from prefmmt_jax.data.content_hash import task_data_digest
+    from prefmmt_jax.data.d4rl import load_d4rl_hdf5
+    from prefmmt_jax.data.labels import load_labels
+
+    teachers = {t: load_labels(out["labels"][t]["npz"]) for t in ("synthetic", "scripted")}
+    return task_data_digest(load_d4rl_hdf5(out["hdf5"]), teachers)
+
+
+@pytest.fixture(scope="module")
+def bundle_builds(tmp_path_factory):
+    """Bundles A and B (two untrained actors) exported by the CLI; the dataset built from A in two
+    caches, then from B in the first."""
+    from prefmmt_jax.data.d4rl import load_d4rl_hdf5
+    from prefmmt_jax.generate import antmaze_policy
+    from prefmmt_jax.generate.antmaze import ensure_antmaze_data, get_preset
+
+    preset = get_preset("test-bundle")
+    work = tmp_path_factory.mktemp("bundles")
+    out = {"folders": {}}
+    for name, seed in (("a", 1), ("b", 2)):
+        ckpt, _ = _checkpoint(work / f"sac_{name}", preset, seed)
+        folder = work / name
+        assert antmaze_policy.main(["export", "--checkpoint", ckpt, "--preset", "test-bundle", "--out",
+                                    str(folder), "--device", "cpu:test"]) == 0
+        out["folders"][name] = folder
+    caches = tmp_path_factory.mktemp("cache_1"), tmp_path_factory.mktemp("cache_2")
+    build = lambda cache, name: ensure_antmaze_data(BUNDLE_TASK, "test-bundle", str(cache), seed=0, progress=False,
+                                                    bundle_folder=out["folders"][name])
+    out["a1"], out["a2"] = build(caches[0], "a"), build(caches[1], "a")
+    out["a2_again"] = build(caches[1], "a")
+    out["digest_a1"], out["digest_a2"] = _data_digest(out["a1"]), _data_digest(out["a2"])
+    out["data_a"] = load_d4rl_hdf5(out["a1"]["hdf5"])
+    out["b"] = build(caches[0], "b")
+    out["digest_b"] = _data_digest(out["b"])
+    out["data_b"] = load_d4rl_hdf5(out["b"]["hdf5"])
+    return out
+
+
+def test_bundle_preset_rebuilds_identically_from_its_bundle(bundle_builds):
+    from prefmmt_jax.data.content_hash import file_sha256
+
+    assert not bundle_builds["a1"]["skipped"] and not bundle_builds["a2"]["skipped"]
+    assert bundle_builds["a2_again"]["skipped"]
+    assert bundle_builds["digest_a1"] == bundle_builds["digest_a2"]
+    attrs = bundle_builds["data_a"]["attrs"]
+    low = attrs["low_level"]
+    low = json.loads(low) if isinstance(low, str) else low
+    npz = bundle_builds["folders"]["a"] / "antmaze-low-level.npz"
+    assert low["controller"] == "bundle" and low["bundle_sha256"] == file_sha256(npz)
+    assert (low["source_checkpoint"], low["eval_return"], low["device"]) == ("ckpt_0001.msgpack", 2.0, "cpu:test")
+    assert attrs["controller"] == "bundle" and "NOT A GOAL REACHER" in attrs["low_level_quality"]
+
+
+def test_another_bundle_rebuilds_other_data(bundle_builds):
+    # same preset, seed and cache: only the actor differs, so the recipe must change and the
+    # actions (policy + the same noise) with it
+    b, a = bundle_builds["data_b"], bundle_builds["data_a"]
+    assert not bundle_builds["b"]["skipped"]
+    assert bundle_builds["digest_b"] != bundle_builds["digest_a1"]
+    np.testing.assert_array_equal(a["infos/qpos"][0], b["infos/qpos"][0])        # the same reset
+    assert not np.allclose(a["actions"][0], b["actions"][0])
+
+
+def test_bundle_records_the_checkpoint_and_loads_its_actor(bundle_builds, tmp_path):
+    from prefmmt_jax.generate.antmaze import get_preset, load_low_level
+
+    preset = get_preset("test-bundle")
+    _, actor = _checkpoint(tmp_path / "sac", preset, 1)       # the actor behind bundle A
+    params, meta, digest = load_low_level(preset, bundle_builds["folders"]["a"])
+    jax.tree_util.tree_map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)), params, actor)
+    assert meta["sac_config"] == preset.sac.to_dict() and meta["hidden_dims"] == [16, 16]
+    assert (meta["transitions"], meta["train_seconds"], meta["checkpoint_index"]) == (80, 3.5, 1)
+    assert meta["version"] == 1 and meta["task"] == "antmaze-low-level" and len(digest) == 64
+
+
+def test_missing_bundle_is_one_clear_error(tmp_path):
+    from prefmmt_jax.generate.antmaze import ensure_antmaze_data
+
+    with pytest.raises(PrefMMTInputError) as err:
+        ensure_antmaze_data(BUNDLE_TASK, "test-bundle", str(tmp_path / "cache"), progress=False,
+                            bundle_folder=tmp_path / "none")
+    text = str(err.value)
+    assert str(tmp_path / "none" / "antmaze-low-level.npz") in text
+    assert f"{BUNDLE_CLI} train --preset test-bundle" in text and "export" in text
+
+
+def test_paper_preset_is_full_with_its_goal_reacher_from_the_bundle(tmp_path, monkeypatch):
+    """The Table 1 protocol's preset: no longer an unknown AntMaze preset; with a bundle it collects
+    with that bundle's actor at full's sizes, without SAC."""
+    import dataclasses
+
+    from prefmmt_jax.generate import antmaze
+    from prefmmt_jax.generate.api import ensure_task_data
+    from prefmmt_jax.generate.behaviour import preset_bundle_folder
+
+    paper, full = antmaze.get_preset("paper"), antmaze.get_preset("full")
+    assert dataclasses.replace(paper, name="full", controller="sac", low_level_quality=full.low_level_quality) == full
+    assert antmaze.low_level_bundle_folder("paper") == preset_bundle_folder("paper")
+    with pytest.raises(PrefMMTInputError, match="goal-reacher bundle not found"):
+        antmaze.ensure_antmaze_data(BUNDLE_TASK, "paper", str(tmp_path / "cache"), bundle_folder=tmp_path / "empty")
+
+    # the bundle written directly (export's checkpoint path is tested above; a 256 x 256 critic
+    # only costs compile time here)
+    from prefmmt_jax.generate.behaviour import write_bundle
+    from prefmmt_jax.rl.networks import TanhGaussianPolicy
+
+    actor = TanhGaussianPolicy(hidden_dims=paper.sac.hidden_dims, action_dim=8).init_params(jax.random.PRNGKey(5), 29)
+    write_bundle("antmaze-low-level", {7: actor},
+                 {"obs_dim": 29, "act_dim": 8, "hidden_dims": list(paper.sac.hidden_dims),
+                  "sac_config": paper.sac.to_dict(),
+                  "sac_hparams": {k: float(v) for k, v in dataclasses.asdict(paper.sac_hparams).items()}},
+                 tmp_path / "paper")
+    seen = {}
+
+    def collect(task, preset, key, actor_params=None, progress=True):
+        seen.update(task=task, preset=preset, params=actor_params)
+        raise KeyboardInterrupt      # stop before 1M rows are collected
+
+    monkeypatch.setattr(antmaze, "collect_dataset", collect)
+    monkeypatch.setattr(antmaze, "train_low_level", lambda *a, **k: pytest.fail("the paper preset trained SAC"))
+    with pytest.raises(KeyboardInterrupt):
+        antmaze.ensure_antmaze_data(BUNDLE_TASK, "paper", str(tmp_path / "cache"), progress=False,
+                                    bundle_folder=tmp_path / "paper")
+    assert seen["task"] == BUNDLE_TASK and seen["preset"] is paper and seen["preset"].transitions == 1_000_000
+    jax.tree_util.tree_map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)),
+                           seen["params"], actor)
+    # through the Table 1 entry point, with the committed folder: a missing bundle, never an unknown preset
+    if not (preset_bundle_folder("paper") / "antmaze-low-level.npz").is_file():
+        with pytest.raises(PrefMMTInputError, match="goal-reacher bundle not found"):
+            ensure_task_data(BUNDLE_TASK, "paper", str(tmp_path / "cache"), progress=False)
+
+
+def test_bundle_cli_refuses_other_sac_settings_and_missing_files(tmp_path, capsys):
+    from prefmmt_jax.generate.antmaze import get_preset
+
+    ckpt, _ = _checkpoint(tmp_path / "sac", get_preset("test-bundle"), 1)
+    for argv, words in (((ckpt, tmp_path / "out", "paper"), "SAC config differs from the 'paper' preset's"),
+                        ((str(tmp_path / "missing.msgpack"), tmp_path / "out"), "SAC checkpoint not found")):
+        code, captured = _export(capsys, *argv)
+        lines = captured.err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and lines[0].startswith(f"{BUNDLE_CLI}: error: "), captured.err
+        assert words in lines[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_bundle_cli_train_exports_the_best_checkpoint(tmp_path, monkeypatch, capsys):
+    """``train`` runs ``train_low_level`` at the preset's settings into ``<root>/sac/antmaze-low-level``
+    and exports the checkpoint it names (faked here: SAC on the ant takes minutes on a CPU)."""
+    from prefmmt_jax.generate import antmaze_policy
+    from prefmmt_jax.generate.antmaze import get_preset, load_low_level
+    from prefmmt_jax.provenance import device_kind
+
+    preset = get_preset("test-bundle")
+    calls = []
+
+    def fake_train(spec, key, out_dir=None, progress=True):
+        calls.append((spec, np.asarray(key).tolist(), out_dir))
+        path, actor = _checkpoint(out_dir, spec, 3, index=2)
+        return actor, {"eval_return": 4.0, "transitions": 80, "checkpoint": path}
+
+    monkeypatch.setattr(antmaze_policy, "train_low_level", fake_train)
+    assert antmaze_policy.main(["train", "--root", str(tmp_path / "root"), "--preset", "test-bundle",
+                                "--out", str(tmp_path / "out")]) == 0
+    assert json.loads(capsys.readouterr().out)["bundle"][0].endswith("antmaze-low-level.npz")
+    assert calls == [(preset, np.asarray(jax.random.PRNGKey(17)).tolist(),
+                      str(tmp_path / "root" / "sac" / "antmaze-low-level"))]
+    _, meta, _ = load_low_level(preset, tmp_path / "out")
+    assert (meta["source_checkpoint"], meta["eval_return"], meta["device"]) == ("ckpt_0002.msgpack", 4.0, device_kind())
+
+
+def test_an_antmaze_build_holds_its_family_lock_and_gets_the_bundle_folder(tmp_path, monkeypatch):
+    """`api.build` builds an AntMaze task under `<root>/locks/<task>` (one builder per family, as the
+    other domains) and hands it the bundle folder it was given."""
+    import fcntl
+    import os
+
+    from prefmmt_jax.data.lock import lock_path
+    from prefmmt_jax.generate import api
+    from prefmmt_jax.paths import preset_root
+
+    seen = {}
+
+    def fake(task, preset, cache_dir, bundle_folder=None, progress=True):
+        fd = os.open(lock_path(os.path.join(preset_root(str(tmp_path), "paper"), "locks", task)), os.O_RDWR)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            seen["locked"] = False
+        except BlockingIOError:
+            seen["locked"] = True
+        finally:
+            os.close(fd)
+        seen["bundle_folder"] = bundle_folder
+        return {"hdf5": "x"}
+
+    from prefmmt_jax.generate import antmaze
+    monkeypatch.setattr(antmaze, "ensure_antmaze_data", fake)
+    out = api.build("paper", ["antmaze-medium-play"], cache_dir=tmp_path, progress=False,
+                    bundle_folder=tmp_path / "bundles")
+    assert out == {"antmaze-medium-play": {"hdf5": "x"}}
+    assert seen == {"locked": True, "bundle_folder": tmp_path / "bundles"}

@@ -123,9 +123,9 @@ def test_bundles_live_per_preset_inside_the_package_data(capsys):
             rel = path.relative_to(package).as_posix()
             assert rel.startswith(f"behaviour_policies/{name}/")
             assert any(fnmatch.fnmatch(rel, g) for g in globs), rel
-    with pytest.raises(SystemExit) as stop:
-        behaviour.main(["train", "--task", "hopper", "--root", "unused", "--preset", "full"])
-    assert stop.value.code == 2 and "paper" in capsys.readouterr().err
+    assert behaviour.main(["train", "--task", "hopper", "--root", "unused", "--preset", "full"]) == 2
+    err = capsys.readouterr().err
+    assert "paper" in err and len(err.strip().splitlines()) == 1
 
 
 def test_grouped_rollout_runs_each_groups_policy_in_its_own_lanes():
@@ -173,3 +173,29 @@ def test_a_task_builds_only_the_datasets_it_reads(rebuilt, tmp_path):
     assert pieces["hopper/medium-replay"]["finished"] == stamp
     both = _digest(rebuilt["first"])
     assert _digest(first | later) == both
+
+
+def test_committed_bundles_are_their_presets_sac_runs():
+    """Every committed bundle loads (actor shapes), records its preset's SAC settings, and its medium /
+    expert picks follow the preset's rule on the bundle's own evaluations."""
+    from prefmmt_jax.generate import presets
+    from prefmmt_jax.generate.locomotion import choose_expert, choose_medium
+    from prefmmt_jax.rl.sac import CheckpointRecord
+
+    found = []
+    for name in ("paper", "tiny"):
+        folder = behaviour.preset_bundle_folder(name)
+        loco = presets.get_preset(name).locomotion
+        for task in ("hopper", "walker2d"):
+            if not behaviour.bundle_paths(task, folder)[0].is_file():
+                continue
+            bundle = behaviour.load_bundle(task, folder)
+            sac_config = {**loco.sac.to_dict(), "episode_length": loco.sac.episode_length or loco.episode_length}
+            assert bundle.meta["sac_config"] == json.loads(json.dumps(sac_config)), (name, task)
+            records = [CheckpointRecord(**{**r, "eval_returns": [], "path": None}) for r in bundle.meta["checkpoints"]]
+            expert = choose_expert(records, loco.expert_checkpoint)
+            assert bundle.expert_index == expert.index
+            assert bundle.medium_index == choose_medium(records, loco.medium_fraction, expert).index
+            assert set(bundle.actors) == set(range(bundle.medium_index + 1)) | {bundle.expert_index}
+            found.append((name, task))
+    assert {("tiny", "hopper"), ("tiny", "walker2d")} <= set(found)

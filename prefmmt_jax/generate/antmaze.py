@@ -18,11 +18,18 @@ D4RL's recipe (``d4rl_facts.md`` 5.5), and what we do:
 The low-level policy: D4RL used an rlkit SAC trained on a goal-reaching ant (goals in a disk of
 radius 10). Ours is SAC (``prefmmt_jax.rl.sac``) on ``GoalReachingAnt``: the same ant on an open
 floor, observation = ant obs without xy (27) + the goal vector clipped to norm 5 (2), dense reward
-= progress toward the goal per second + 1 on reaching it (then a new goal is drawn). The ``full``
-preset trains it on the GPU. The ``tiny`` preset trains it only briefly on the CPU: it is a
-PARTIALLY TRAINED controller that mostly does not reach far goals, so tiny datasets have few
-successes -- recorded as ``low_level_quality`` in every file's attrs. The ``test`` preset uses
-uniform random actions (plumbing only, also recorded).
+= progress toward the goal per second + 1 on reaching it (then a new goal is drawn). Where it
+comes from is the preset's ``controller``:
+* ``"sac"``: trained inside the build. The ``full`` preset trains it on the GPU. The ``tiny``
+  preset trains it only briefly on the CPU: it is a PARTIALLY TRAINED controller that mostly does
+  not reach far goals, so tiny datasets have few successes -- recorded as ``low_level_quality`` in
+  every file's attrs.
+* ``"bundle"``: read from a committed file, ``behaviour_policies/<preset>/antmaze-low-level.npz``
+  (+ ``.json``), no SAC in the build. ``paper`` (the Table 1 protocol) = ``full`` with the actor
+  of one SAC run at full's settings; ``test-bundle`` reads a tiny actor the tests write. The data's
+  recipe hash holds the npz's sha256. The bundle is made by ``python -m
+  prefmmt_jax.generate.antmaze_policy export|train`` (see ``antmaze_policy``).
+* ``"random"``: uniform random actions (``test``: plumbing only, also recorded).
 
 Labels (same pairs for every teacher, PT's layout + our npz, like ``generate/preferences.py``):
 * ``scripted``: PT label_type 1 (AntMaze): sum of sparse rewards, exact ties -> [0.5, 0.5];
@@ -32,13 +39,14 @@ Labels (same pairs for every teacher, PT's layout + our npz, like ``generate/pre
   endpoints only) + 4 * reached (the target was reached in the clip); ties within 0.5 m; 5% of
   decided labels flipped. Marked ``synthetic`` in the metadata.
 
-  antmaze_policy.py   the goal reacher, its SAC training, the planner-driven collection loop
+  antmaze_policy.py   the goal reacher, its SAC training and bundle, the planner-driven collection loop
   antmaze_teacher.py  the maze teacher's scores
   antmaze.py          presets, the dataset and label files, the cache entry point; re-exports both
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import time
 from typing import Any, Dict, Mapping, Optional, Tuple
@@ -53,9 +61,11 @@ from prefmmt_jax.data.queries import sample_query_pairs
 from prefmmt_jax.data.teacher import scripted_labels
 from prefmmt_jax.envs.antmaze import AntMazeConfig, AntMazeEnv, GOAL_THRESHOLD
 from prefmmt_jax.errors import PrefMMTInputError
-from prefmmt_jax.generate.antmaze_policy import (GOAL_CLIP, POLICY_OBS_SIZE, GoalReachingAnt,  # noqa: F401
-                                                 collection_env, initial_states, make_collect_fn,
-                                                 make_controller, policy_obs, train_low_level)
+from prefmmt_jax.generate.antmaze_policy import (GOAL_CLIP, LOW_LEVEL_BUNDLE, POLICY_OBS_SIZE,  # noqa: F401
+                                                 GoalReachingAnt, collection_env, export_low_level,
+                                                 initial_states, load_low_level, low_level_bundle_folder,
+                                                 low_level_key, make_collect_fn, make_controller, policy_obs,
+                                                 train_low_level)
 from prefmmt_jax.generate.antmaze_teacher import MazeTeacher, maze_progress_scores, path_distance
 from prefmmt_jax.paths import preset_root
 from prefmmt_jax.rl.sac import SACConfig, SACHparams
@@ -72,13 +82,13 @@ RECIPE_VERSION = "2"   # 2: AntMaze walls = one box per cell + exact broad phase
 @dataclasses.dataclass(frozen=True)
 class AntMazePreset:
     name: str
-    controller: str                   # "sac" | "random"
+    controller: str                   # "sac" (trained here) | "bundle" (committed SAC actor) | "random"
     n_lanes: int                      # episodes collected side by side
     episodes_per_lane: int
     episode_length: int = 1000
     action_noise: float = 0.2         # D4RL: N(0, 0.2^2)
     chunk_steps: int = 100            # env steps per jitted collection call
-    sac: Optional[SACConfig] = None
+    sac: Optional[SACConfig] = None   # "bundle": the settings its actor was trained with (and its net)
     sac_hparams: SACHparams = SACHparams()
     sac_chunks: int = 0
     goal_episode_length: int = 200    # low-level training episodes (goals within radius 10)
@@ -128,6 +138,23 @@ PRESETS: Dict[str, AntMazePreset] = {
                           "Euler 0.02 s x 5 physics, torso+feet wall contacts"),
 }
 
+# The paper-protocol data: `full` with its goal reacher read from the committed bundle
+# behaviour_policies/paper/antmaze-low-level.npz, the actor of one SAC run at full's settings, so
+# building the data trains no SAC (about 400 s on an H100, and not bit-reproducible across machines).
+PRESETS["paper"] = dataclasses.replace(
+    PRESETS["full"], name="paper", controller="bundle",
+    low_level_quality="SAC goal reacher of the full preset's settings (2M transitions), read from the "
+                      "committed bundle behaviour_policies/paper/antmaze-low-level.npz")
+# `test`'s physics and labels with a tiny actor read from a bundle (the tests write it); one
+# episode, as the tests build it three times
+PRESETS["test-bundle"] = dataclasses.replace(
+    PRESETS["test"], name="test-bundle", controller="bundle", episodes_per_lane=1,
+    sac=SACConfig(n_envs=2, buffer_rows=100, batch_size=16, hidden_dims=(16, 16), steps_per_chunk=20,
+                  updates_per_step=1, random_steps=10, learning_starts=40, episode_length=50),
+    sac_chunks=2, goal_episode_length=50,
+    low_level_quality="NOT A GOAL REACHER: a tiny actor read from a test bundle (test preset, plumbing only); "
+                      "Euler 0.02 s x 5 physics, torso+feet wall contacts")
+
 
 def get_preset(preset: Any) -> AntMazePreset:
     if isinstance(preset, AntMazePreset):
@@ -161,19 +188,25 @@ def relabel(rows: Mapping[str, np.ndarray], target: np.ndarray) -> Dict[str, np.
     return out
 
 
+@functools.lru_cache(maxsize=1)
+def _collector(maze: str, kind: str, preset: AntMazePreset):
+    """The collection env and its compiled loop. The actor params are an argument of the loop, so
+    a rebuild from another bundle in the same process reuses the compile (tens of seconds on a CPU)."""
+    env = collection_env(maze, kind, preset)
+    return env, make_collect_fn(env, make_controller(preset), preset)
+
+
 def collect_dataset(task: str, preset: AntMazePreset, key: jax.Array, actor_params=None,
                     progress: bool = True) -> Tuple[Dict[str, np.ndarray], Dict[str, Any]]:
     """The D4RL dict of one dataset and its attrs."""
     from tqdm.auto import tqdm
 
     maze, kind = parse_task(task)
-    env = collection_env(maze, kind, preset)
+    env, collect = _collector(maze, kind, preset)
     target_key, run_key = jax.random.split(key)
     # One evaluation target for the whole file, as D4RL's relabel script (eval map's G cell + noise).
     eval_env = AntMazeEnv(AntMazeConfig(maze=maze, **preset.physics()))
     target = np.asarray(jax.jit(eval_env.sample_goal)(target_key), np.float64)
-    act = make_controller(preset, actor_params)
-    collect = make_collect_fn(env, act, preset)
     states = initial_states(env, preset.n_lanes, preset.episode_length)
     total_steps = preset.episodes_per_lane * preset.episode_length
     n_chunks = -(-total_steps // preset.chunk_steps)
@@ -273,7 +306,8 @@ def dataset_path(root: str, task: str) -> str:
 
 
 def _low_level_params(preset: AntMazePreset, root: str, manifest, seed: int, progress: bool):
-    """The goal reacher, trained once per preset (it walks on an open floor: no maze involved)."""
+    """The goal reacher of a ``controller="sac"`` preset, trained once per preset (it walks on an
+    open floor: no maze involved)."""
     from prefmmt_jax.generate.presets import recipe_hash
     from prefmmt_jax.rl import sac as sac_lib
 
@@ -283,7 +317,7 @@ def _low_level_params(preset: AntMazePreset, root: str, manifest, seed: int, pro
                           "episode": preset.goal_episode_length, "physics": preset.physics()})
     if not manifest.is_done(piece, recipe):
         out_dir = os.path.join(root, "sac", "antmaze-low-level")
-        _, record = train_low_level(preset, jax.random.PRNGKey(seed + 17), out_dir, progress=progress)
+        _, record = train_low_level(preset, low_level_key(seed), out_dir, progress=progress)
         manifest.record(piece, recipe, [record["checkpoint"], record["checkpoint"] + ".json"], record)
         manifest.ran.append(piece)
     else:
@@ -294,10 +328,12 @@ def _low_level_params(preset: AntMazePreset, root: str, manifest, seed: int, pro
 
 
 def ensure_antmaze_data(task: str, preset: Any = "tiny", cache_dir=None, seed: int = 0,
-                        progress: bool = True) -> Dict[str, Any]:
+                        progress: bool = True, bundle_folder=None) -> Dict[str, Any]:
     """Build (or find) the dataset and labels of an AntMaze task under ``<cache_dir>/<preset>``.
 
-    Resumable through the preset's build manifest. Returns the same keys as
+    Resumable through the preset's build manifest. A ``controller="bundle"`` preset reads its goal
+    reacher from ``bundle_folder`` (None: ``behaviour_policies/<preset>/``), and the data's recipe
+    hash holds the bundle's sha256. Returns the same keys as
     ``generate.api.ensure_task_data``: ``hdf5``, ``env_id``, ``task``, ``domain``, ``root``,
     ``labels`` ({teacher: {pt_dir, pt_data_dir, npz, n_pairs}, query_len}), ``references``
     (None: AntMaze is scored 0/1 with D4RL's REF 0 / 1), plus ``skipped``."""
@@ -328,6 +364,11 @@ def ensure_antmaze_data(task: str, preset: Any = "tiny", cache_dir=None, seed: i
     params, ll_record = None, {"controller": spec.controller}
     if spec.controller == "sac":
         ll_hash = manifest.pieces.get("antmaze/low-level", {}).get("hash")
+    elif spec.controller == "bundle":
+        params, meta, ll_hash = load_low_level(spec, bundle_folder)     # ll_hash: the npz's sha256
+        ll_record = {"controller": "bundle", "bundle": f"{LOW_LEVEL_BUNDLE}.npz", "bundle_sha256": ll_hash,
+                     **{k: meta.get(k) for k in ("source_checkpoint", "eval_return", "transitions",
+                                                 "train_seconds", "device")}}
     else:
         ll_hash = "random"
     recipe = recipe_hash({"task": task, "seed": seed, "version": RECIPE_VERSION, "low_level": ll_hash}, spec)
@@ -352,6 +393,7 @@ def ensure_antmaze_data(task: str, preset: Any = "tiny", cache_dir=None, seed: i
 
 
 __all__ = ["TASKS", "PRESETS", "AntMazePreset", "get_preset", "parse_task", "policy_obs", "GoalReachingAnt",
-           "train_low_level", "make_controller", "collection_env", "make_collect_fn", "relabel",
+           "train_low_level", "low_level_key", "export_low_level", "load_low_level", "low_level_bundle_folder",
+           "LOW_LEVEL_BUNDLE", "make_controller", "collection_env", "make_collect_fn", "relabel",
            "collect_dataset", "MazeTeacher", "path_distance", "maze_progress_scores", "build_antmaze_labels",
            "dataset_path", "ensure_antmaze_data", "reference_returns"]

@@ -1,9 +1,25 @@
 """The AntMaze behaviour policy: a low-level goal-reaching ant (SAC on ``GoalReachingAnt``)
 steered by the BFS waypoint planner, and the jitted collection loop that runs it on all lanes.
-``prefmmt_jax.generate.antmaze`` (presets, dataset build) re-exports every name here."""
+``prefmmt_jax.generate.antmaze`` (presets, dataset build) re-exports every name here.
+
+The goal reacher of a bundle preset (``controller="bundle"``: ``paper``) is not trained where the
+data are built but read from a committed bundle, ``behaviour_policies/<preset>/antmaze-low-level.npz``
+(+ ``.json``; ``generate.behaviour``'s bundle format, one checkpoint). Made by::
+
+    python -m prefmmt_jax.generate.antmaze_policy export --checkpoint CKPT [--preset paper]
+    python -m prefmmt_jax.generate.antmaze_policy train --root DIR [--preset paper]
+
+``export`` takes a SAC checkpoint of the preset's SAC settings (``rl.sac.save_agent``'s
+``ckpt_XXXX.msgpack`` + ``.json``, e.g. a ``full`` build's ``sac/antmaze-low-level/``); ``train``
+runs that SAC first (``train_low_level``) and exports its best-evaluated checkpoint.
+"""
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Callable, Dict, Optional
+import dataclasses
+import json
+import os
+import pathlib
+from typing import TYPE_CHECKING, Any, Callable, Dict, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -11,6 +27,7 @@ import jax.numpy as jnp
 from prefmmt_jax.envs.antmaze import AntMazeConfig, AntMazeEnv, GOAL_THRESHOLD, TORQUE_LIMIT
 from prefmmt_jax.envs.base import Env, EnvState, as_float
 from prefmmt_jax.envs.maze import MazeArrays
+from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.rl.networks import TanhGaussianPolicy
 
 if TYPE_CHECKING:
@@ -18,6 +35,8 @@ if TYPE_CHECKING:
 
 POLICY_OBS_SIZE = 29          # ant obs without xy (27) + clipped goal vector (2)
 GOAL_CLIP = 5.0
+LOW_LEVEL_BUNDLE = "antmaze-low-level"      # the bundle's name: <folder>/antmaze-low-level.npz | .json
+BUNDLE_PROG = "python -m prefmmt_jax.generate.antmaze_policy"
 
 
 # --------------------------------------------------------------------------------------------
@@ -88,6 +107,11 @@ class GoalReachingAnt(Env):
                              done=done, metrics=metrics, info=info)
 
 
+def low_level_key(seed: int) -> jax.Array:
+    """The goal reacher's SAC key for a data build of ``seed`` (the bundle CLI trains with seed 0's)."""
+    return jax.random.PRNGKey(seed + 17)
+
+
 def train_low_level(preset: AntMazePreset, key: jax.Array, out_dir: Optional[str] = None,
                     progress: bool = True):
     """SAC on ``GoalReachingAnt``; returns (actor params, record dict)."""
@@ -118,6 +142,90 @@ def make_controller(preset: AntMazePreset, actor_params=None) -> Callable[[Any, 
         return jnp.tanh(mean[0])
 
     return act
+
+
+# --------------------------------------------------------------------------------------------
+# The committed goal reacher of a bundle preset
+# --------------------------------------------------------------------------------------------
+
+def low_level_bundle_folder(preset_name: str) -> pathlib.Path:
+    """Beside the preset's locomotion bundles: ``behaviour_policies/<preset>/``."""
+    from prefmmt_jax.generate.behaviour import preset_bundle_folder
+
+    return preset_bundle_folder(preset_name)
+
+
+def _sac_settings(preset: AntMazePreset) -> Dict[str, Any]:
+    """The SAC settings a bundle must have been trained with, as ``save_agent``'s record holds them."""
+    return {"config": preset.sac.to_dict(),
+            "hparams": {k: float(v) for k, v in dataclasses.asdict(preset.sac_hparams).items()}}
+
+
+def _check_sac_settings(found: Dict[str, Any], preset: AntMazePreset, file: str) -> None:
+    # A goal reacher of other settings would make data the preset does not describe (its recipe
+    # hash holds the preset's SAC settings), so it is refused rather than recorded.
+    for name, want in _sac_settings(preset).items():
+        if found.get(name) != want:
+            raise PrefMMTInputError(f"SAC {name} differs from the {preset.name!r} preset's", file=file,
+                                    field=name, expected=json.dumps(want, sort_keys=True))
+
+
+def export_low_level(checkpoint: str, preset: AntMazePreset, out_folder, device: Optional[str] = None
+                     ) -> Tuple[str, str]:
+    """The actor of a ``save_agent`` checkpoint (``ckpt_XXXX.msgpack`` + its ``.json`` record) of the
+    preset's SAC settings into ``<out>/antmaze-low-level.npz`` + ``.json`` (no pickle: msgpack in,
+    npz out). ``device``: where it trained (None: the record's ``device``, else "unknown")."""
+    from prefmmt_jax.generate.behaviour import write_bundle
+    from prefmmt_jax.rl.sac import load_actor_params
+
+    record_path = checkpoint + ".json"
+    for path in (checkpoint, record_path):
+        if not os.path.isfile(path):
+            raise PrefMMTInputError("SAC checkpoint not found", file=path,
+                                    expected="a ckpt_XXXX.msgpack written by rl.sac.save_agent, with its .json")
+    try:
+        with open(record_path, "r", encoding="utf-8") as handle:
+            record = json.load(handle)
+    except ValueError as err:
+        raise PrefMMTInputError(f"not JSON ({err})", file=record_path) from err
+    if not isinstance(record, dict):
+        raise PrefMMTInputError("not a SAC checkpoint record", file=record_path, expected="a JSON object")
+    _check_sac_settings(record, preset, record_path)
+    params = load_actor_params(checkpoint, POLICY_OBS_SIZE, 8, tuple(preset.sac.hidden_dims))
+    meta = {"obs_dim": POLICY_OBS_SIZE, "act_dim": 8, "hidden_dims": list(preset.sac.hidden_dims),
+            "preset": preset.name, "sac_config": record["config"], "sac_hparams": record["hparams"],
+            "goal_episode_length": preset.goal_episode_length, "physics": preset.physics(),
+            "source_checkpoint": os.path.basename(checkpoint), "checkpoint_index": int(record.get("index", 0)),
+            **{k: record.get(k) for k in ("eval_return", "eval_returns", "transitions", "updates", "train_seconds")},
+            "device": device or record.get("device") or "unknown"}
+    return write_bundle(LOW_LEVEL_BUNDLE, {meta["checkpoint_index"]: params}, meta, out_folder)
+
+
+def load_low_level(preset: AntMazePreset, folder=None) -> Tuple[Any, Dict[str, Any], str]:
+    """(actor params, bundle meta, sha256 of the npz) of a bundle preset's goal reacher, read from
+    ``folder`` (None: ``behaviour_policies/<preset>/``)."""
+    from prefmmt_jax.generate.behaviour import bundle_paths, load_bundle
+
+    folder = pathlib.Path(folder if folder is not None else low_level_bundle_folder(preset.name))
+    for path in bundle_paths(LOW_LEVEL_BUNDLE, folder):
+        if not path.is_file():
+            raise PrefMMTInputError(
+                f"AntMaze goal-reacher bundle not found (the {preset.name!r} preset reads its low-level SAC "
+                "actor from it and does not train SAC)", file=str(path), field="preset",
+                expected=f"the bundle made by `{BUNDLE_PROG} train --preset {preset.name} --root DIR` or "
+                         f"`{BUNDLE_PROG} export --preset {preset.name} --checkpoint CKPT`, in {folder}")
+    bundle = load_bundle(LOW_LEVEL_BUNDLE, folder)
+    meta_path = str(bundle_paths(LOW_LEVEL_BUNDLE, folder)[1])
+    if (bundle.meta.get("obs_dim"), bundle.meta.get("act_dim")) != (POLICY_OBS_SIZE, 8):
+        raise PrefMMTInputError("bundle of another observation / action size", file=meta_path,
+                                field="obs_dim/act_dim", expected=f"{POLICY_OBS_SIZE}, 8")
+    _check_sac_settings({"config": bundle.meta.get("sac_config"), "hparams": bundle.meta.get("sac_hparams")},
+                        preset, meta_path)
+    if len(bundle.actors) != 1:
+        raise PrefMMTInputError("the goal-reacher bundle must hold one actor", file=meta_path,
+                                field="stored_checkpoints", expected="one checkpoint index")
+    (params,) = bundle.actors.values()
+    return params, bundle.meta, bundle.digest
 
 
 # --------------------------------------------------------------------------------------------
@@ -174,3 +282,52 @@ def initial_states(env: AntMazeEnv, n_lanes: int, episode_length: int) -> EnvSta
     shapes = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
     zeros = jax.tree_util.tree_map(lambda x: jnp.zeros((n_lanes,) + x.shape, x.dtype), shapes)
     return zeros.replace(info={**zeros.info, "steps": jnp.full((n_lanes,), episode_length, jnp.int32)})
+
+
+# --------------------------------------------------------------------------------------------
+# CLI: make a bundle preset's goal-reacher bundle
+# --------------------------------------------------------------------------------------------
+
+def build_parser():
+    from prefmmt_jax import cli_common as cli
+    from prefmmt_jax.generate.antmaze import PRESETS
+
+    bundled = sorted(name for name, spec in PRESETS.items() if spec.controller == "bundle")
+    p = cli.Parser(BUNDLE_PROG, description="Make the committed goal-reacher bundle of an AntMaze "
+                                             "bundle preset (behaviour_policies/<preset>/antmaze-low-level.npz).")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=cli.Parser)
+    e = sub.add_parser("export", help="export the actor of an existing SAC checkpoint of the preset's settings")
+    e.add_argument("--checkpoint", required=True, help="a ckpt_XXXX.msgpack written by rl.sac.save_agent (+ .json)")
+    e.add_argument("--device", default=None, help="the device it trained on; None: its record's, else unknown")
+    t = sub.add_parser("train", help="train the goal reacher at the preset's SAC settings, export its best checkpoint")
+    t.add_argument("--root", required=True, help="working folder (SAC checkpoints under sac/antmaze-low-level/)")
+    for q in (e, t):
+        q.add_argument("--preset", default="paper", choices=bundled, help="the AntMaze preset the bundle serves")
+        q.add_argument("--out", default=None, help="where the bundle goes; None: behaviour_policies/<preset>/")
+    return p
+
+
+def run(args) -> int:
+    from prefmmt_jax.generate.antmaze import get_preset
+    from prefmmt_jax.provenance import device_kind
+
+    preset = get_preset(args.preset)
+    out = args.out if args.out is not None else low_level_bundle_folder(args.preset)
+    if args.command == "export":
+        paths = export_low_level(args.checkpoint, preset, out, device=args.device)
+    else:
+        # seed 0's key and checkpoint folder: the run a `full` data build of the goal reacher makes
+        _, record = train_low_level(preset, low_level_key(0), os.path.join(args.root, "sac", "antmaze-low-level"))
+        paths = export_low_level(record["checkpoint"], preset, out, device=device_kind())
+    print(json.dumps({"bundle": list(paths)}))
+    return 0
+
+
+def main(argv=None) -> int:
+    from prefmmt_jax import cli_common as cli
+
+    return cli.run_main(build_parser(), run, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -111,16 +111,15 @@ def build(preset: str, tasks: Iterable[str], cache_dir=None, progress: bool = Tr
     bar = tqdm(bases, desc=f"datasets ({preset})", disable=not progress)
     for domain, base in bar:
         bar.set_postfix(task=base)
-        if domain == "antmaze":
-            results[base] = _antmaze(base, preset, cache_dir)
-            continue
         # one builder per task family at a time: a concurrent slice of the same family waits,
         # then finds the pieces done in the manifest instead of building them twice
         with file_lock(os.path.join(root, "locks", base),
                        on_wait=lambda b=base: print(f"[datasets] waiting for another build of {b} in {root}",
                                                     file=sys.stderr, flush=True)):
             manifest.refresh()
-            if domain == "locomotion":
+            if domain == "antmaze":          # its own manifest handle, the same file
+                results[base] = _antmaze(base, preset, cache_dir, bundle_folder, progress)
+            elif domain == "locomotion":
                 if spec.locomotion.rebuild is not None:      # from the committed behaviour policies
                     from prefmmt_jax.generate import behaviour
                     paths = behaviour.rebuild_task(base, spec.locomotion, preset, root, manifest, spec.seed,
@@ -177,12 +176,12 @@ def build(preset: str, tasks: Iterable[str], cache_dir=None, progress: bool = Tr
     return results
 
 
-def _antmaze(task: str, preset: str, cache_dir) -> Dict:
+def _antmaze(task: str, preset: str, cache_dir, bundle_folder=None, progress: bool = True) -> Dict:
     if importlib.util.find_spec("prefmmt_jax.generate.antmaze") is None:
         raise PrefMMTInputError(f"AntMaze data ({task!r}) need prefmmt_jax.generate.antmaze, which is not "
                                 "available", field="task")
     module = importlib.import_module("prefmmt_jax.generate.antmaze")
-    return module.ensure_antmaze_data(task, preset, cache_dir)
+    return module.ensure_antmaze_data(task, preset, cache_dir, bundle_folder=bundle_folder, progress=progress)
 
 
 def ensure_task_data(task: str, preset: str = "tiny", cache_dir=None, progress: bool = True) -> Dict:
@@ -193,8 +192,6 @@ def ensure_task_data(task: str, preset: str = "tiny", cache_dir=None, progress: 
     ``reference_scores.json`` to pass as ``path=``; None for MetaWorld), ``root``.
     AntMaze tasks are delegated to ``prefmmt_jax.generate.antmaze.ensure_antmaze_data``."""
     domain, base, kind = parse_task(task)
-    if domain == "antmaze":
-        return _antmaze(task, preset, cache_dir)
     if domain == "locomotion" and kind is None:
         raise PrefMMTInputError(f"task {task!r} names no dataset", field="task",
                                 expected=f"{base}-<{'|'.join(locomotion.DATASETS)}>")

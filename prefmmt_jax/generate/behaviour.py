@@ -310,46 +310,51 @@ def rebuild_task(task: str, preset: LocomotionPreset, preset_name: str, root: st
 
 
 # ----------------------------------------------------------------------------- CLI
-def main(argv=None) -> int:
-    """``python -m prefmmt_jax.generate.behaviour train --task hopper --root DIR [--preset paper]``:
-    train SAC at the preset's settings (resumable: rerun to continue), then write the task's bundle
-    to ``--out`` (default: the preset's folder, ``behaviour_policies/<preset>/``)."""
-    import argparse
-    import sys
+BUNDLE_PROG = "python -m prefmmt_jax.generate.behaviour"
 
-    from prefmmt_jax.generate.presets import PRESETS, get_preset
+
+def build_parser():
+    from prefmmt_jax import cli_common as cli
+    from prefmmt_jax.generate.presets import PRESETS
 
     rebuilding = sorted(name for name, spec in PRESETS.items() if spec.locomotion.rebuild is not None)
-    p = argparse.ArgumentParser(prog="python -m prefmmt_jax.generate.behaviour",
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    sub = p.add_subparsers(dest="command", required=True)
-    t = sub.add_parser("train", help="train SAC and export the task's bundle for a rebuilding preset",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = cli.Parser(BUNDLE_PROG, description="Train the SAC run of a rebuilding data preset and write the "
+                                             "task's committed bundle (behaviour_policies/<preset>/).")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=cli.Parser)
+    t = sub.add_parser("train", help="train SAC and export the task's bundle for a rebuilding preset")
     t.add_argument("--task", required=True, choices=locomotion.TASKS)
     t.add_argument("--root", required=True, help="working folder (SAC checkpoints, resume file)")
     t.add_argument("--preset", default="paper", choices=rebuilding,
                    help="the data preset the bundle serves (its SAC settings are trained)")
     t.add_argument("--out", default=None, help="where the bundle goes; None: behaviour_policies/<preset>/")
-    t.add_argument("--mjx_impl", "--mjx-impl", default="jax", choices=locomotion.MJX_IMPLS)
+    t.add_argument("--mjx_impl", default="jax", choices=locomotion.MJX_IMPLS)
     t.add_argument("--max_seconds", type=float, default=None,
                    help="end SAC at the first checkpoint after this much training time (the bundle "
                         "records how far it ran; rerun without it to resume to the preset's length)")
-    args = p.parse_args(argv)
-    try:
-        preset = get_preset(args.preset)
-        lp = preset.locomotion
-        env = locomotion._env(args.task, lp, None, locomotion.build_solver(lp, args.mjx_impl))
-        h = locomotion.sac_recipe_hash(args.task, lp, args.preset, preset.seed, args.mjx_impl)
-        resume = os.path.join(locomotion.sac_dir(args.root, args.task), f"resume_{h[:16]}.npz")
-        stop = None if args.max_seconds is None else (lambda rec: rec.train_seconds >= args.max_seconds)
-        locomotion.train_behaviour_sac(args.task, lp, args.root, preset.seed, env, True, resume, stop)
-        out_folder = args.out if args.out is not None else preset_bundle_folder(args.preset)
-        out = export_bundle(args.task, args.root, out_folder, env.observation_size, env.action_size)
-    except PrefMMTInputError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    return p
+
+
+def run(args) -> int:
+    """Train SAC at the preset's settings (resumable: rerun to continue), then write the bundle."""
+    from prefmmt_jax.generate.presets import get_preset
+
+    preset = get_preset(args.preset)
+    lp = preset.locomotion
+    env = locomotion._env(args.task, lp, None, locomotion.build_solver(lp, args.mjx_impl))
+    h = locomotion.sac_recipe_hash(args.task, lp, args.preset, preset.seed, args.mjx_impl)
+    resume = os.path.join(locomotion.sac_dir(args.root, args.task), f"resume_{h[:16]}.npz")
+    stop = None if args.max_seconds is None else (lambda rec: rec.train_seconds >= args.max_seconds)
+    locomotion.train_behaviour_sac(args.task, lp, args.root, preset.seed, env, True, resume, stop)
+    out_folder = args.out if args.out is not None else preset_bundle_folder(args.preset)
+    out = export_bundle(args.task, args.root, out_folder, env.observation_size, env.action_size)
     print(json.dumps({"bundle": out}))
     return 0
+
+
+def main(argv=None) -> int:
+    """``python -m prefmmt_jax.generate.behaviour train --task hopper --root DIR [--preset paper]``."""
+    from prefmmt_jax import cli_common as cli
+    return cli.run_main(build_parser(), run, argv)
 
 
 if __name__ == "__main__":
