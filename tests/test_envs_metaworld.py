@@ -67,3 +67,28 @@ def test_names_and_bad_input(button_batch):
     with pytest.raises(PrefMMTInputError, match=r"field 'actions'.*\(2, 4\)"):
         button_batch.step(np.zeros((3, 4)))
     assert button_batch.episode_length == 500
+
+
+@pytest.mark.parametrize("task", ["sweep-into", "drawer-open", "button-press", "window-close"])
+def test_lane_replays_alone_and_reset_ignores_history(task):
+    """What the parallel data build relies on: lane k of a wide batch is a one-env batch with
+    ``first_lane=k``, and a reset depends on the seed only, not on the episodes before it."""
+    actions = np.random.default_rng(1).uniform(-1, 1, (25, 2, 4))
+
+    def replay(batch, lanes, seed):
+        it = iter(actions[:, lanes])
+        return batch.rollout(lambda obs: next(it), seed=seed, record=True, max_steps=25)
+
+    def same(a, b, lane):
+        fields = ("observations", "actions", "rewards", "successes")
+        return (all(getattr(a, f)[lane].tobytes() == getattr(b, f)[0].tobytes() for f in fields)
+                and all(a.render_states[k][lane].tobytes() == b.render_states[k][0].tobytes()
+                        for k in a.render_states))
+
+    with MetaWorldBatch(task, 2, seed=0) as wide, MetaWorldBatch(task, 1, seed=0, first_lane=1) as narrow:
+        ref = replay(wide, slice(0, 2), seed=7)
+        assert same(ref, replay(narrow, slice(1, 2), seed=7), lane=1)
+        narrow.rollout(scripted_policy(task), seed=99, max_steps=500)   # a whole other episode first
+        narrow.set_first_lane(0)
+        assert same(ref, replay(narrow, slice(0, 1), seed=7), lane=0)
+        assert not same(ref, replay(narrow, slice(0, 1), seed=8), lane=0)

@@ -225,6 +225,75 @@ def test_metaworld_tiny_task_has_successes_and_failures(tmp_path, capsys):
     assert (episode[labels.indices_1] == episode[labels.indices_1 + 49]).all()
 
 
+def test_metaworld_parallel_build_is_bit_identical(monkeypatch):
+    """Worker processes give the single-process build's arrays, row for row, whatever the count."""
+    import dataclasses
+
+    from prefmmt_jax.generate import metaworld as gm
+
+    # 6 episodes on 4 lanes: two batches a level, the second keeping two lanes (the other two are
+    # drawn for but not run); 2 workers cut a batch into units of lanes [0, 2) and [2, 4). So each
+    # lane's share of the draws, a unit not starting at lane 0 and the episode order are exercised.
+    mw = dataclasses.replace(PRESET.metaworld, noise_levels=(0.1, 1.0), episodes_per_level=6, n_envs=4,
+                             episode_length=30, include_random=True, include_cross_task=True)
+    one, one_stats = gm.collect_task("drawer-open", mw, 3, progress=False, workers=1)
+    plan = [gm._Batch(0, 0.1, 0, None, 4, 0), gm._Batch(0, 0.1, 1, None, 2, 4)] * 4
+    assert gm._unit_lanes(plan, 4, 2) == {4: [(0, 2), (2, 4)], 2: [(0, 2)]}
+
+    def not_in_process(*args, **kwargs):
+        raise AssertionError("workers=2 ran the single-process build")
+
+    monkeypatch.setattr(gm, "_sync_batches", not_in_process)
+    two, two_stats = gm.collect_task("drawer-open", mw, 3, progress=False, workers=2)
+    assert sorted(two) == sorted(one) and {"infos/qpos", "infos/site_pos", "infos/episode"} <= set(one)
+    for name in one:
+        assert two[name].dtype == one[name].dtype and two[name].shape == one[name].shape, name
+        assert two[name].tobytes() == one[name].tobytes(), name
+    assert two_stats == one_stats
+    # Equal bytes mean equal rows: episodes differ from each other, so a swap of two would show.
+    obs = one["observations"].reshape(-1, 30, 39)
+    assert obs.shape[0] == 4 * 6 and len({o.tobytes() for o in obs}) == obs.shape[0]
+    np.testing.assert_array_equal(one["infos/episode"].reshape(-1, 30)[:, 0], np.arange(24))
+
+
+def test_metaworld_batch_noise_drawn_at_once_matches_step_by_step():
+    """What the parallel build relies on: one [T, n, 4] draw is T successive [n, 4] draws."""
+    a, b = np.random.default_rng(5), np.random.default_rng(5)
+    np.testing.assert_array_equal(np.stack([a.standard_normal((3, 4)) for _ in range(50)]),
+                                  b.standard_normal((50, 3, 4)))
+    np.testing.assert_array_equal(np.stack([a.uniform(-1.0, 1.0, size=(3, 4)) for _ in range(50)]),
+                                  b.uniform(-1.0, 1.0, size=(50, 3, 4)))
+    assert a.random() == b.random()
+
+
+def test_metaworld_worker_count(monkeypatch, tmp_path, capsys):
+    from prefmmt_jax.generate import cli
+    from prefmmt_jax.generate import metaworld as gm
+
+    monkeypatch.setattr(gm, "available_cores", lambda: 16)
+    monkeypatch.delenv(gm.WORKERS_ENV, raising=False)
+    assert gm.resolve_workers(None, 600_000) == 16                     # full / paper: a core each
+    assert gm.resolve_workers(None, 45_000) == 4                       # >= MIN_STEPS_PER_WORKER each
+    assert gm.resolve_workers(None, 10_000) == 1                       # tiny: in process
+    assert gm.resolve_workers(3, 600_000) == 3
+    monkeypatch.setenv(gm.WORKERS_ENV, "5")
+    assert gm.resolve_workers(None, 1_000) == 5 and gm.resolve_workers(2, 1_000) == 2   # keyword wins
+    monkeypatch.setenv(gm.WORKERS_ENV, "auto")
+    assert gm.resolve_workers(None, 600_000) == 16
+    for bad in ("0", "two", "-1"):
+        monkeypatch.setenv(gm.WORKERS_ENV, bad)
+        with pytest.raises(PrefMMTInputError, match=f"field '{gm.WORKERS_ENV}'.*positive integer"):
+            gm.resolve_workers(None, 600_000)
+    with pytest.raises(PrefMMTInputError, match="field 'workers'"):
+        gm.resolve_workers(0, 600_000)
+    # the CLI convention: one stderr line, exit 2
+    monkeypatch.setenv(gm.WORKERS_ENV, "two")
+    assert cli.main(["--preset", "test", "--tasks", "drawer-open", "--out", str(tmp_path),
+                     "--no-progress", "--no-compile-cache"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and gm.WORKERS_ENV in err
+
+
 def test_bad_task_names_rejected():
     with pytest.raises(PrefMMTInputError, match="unknown task"):
         api.parse_task("halfcheetah-medium")

@@ -18,8 +18,11 @@ the task's placed body and site (``RENDER_BODY``, ``RENDER_SITE``: reset moves t
 not in ``qpos``).
 
 ``MetaWorldBatch`` runs ``n_envs`` episodes side by side (``SyncVectorEnv`` by default; measured
-on 2 cores: see ``experiments/bench_mjx_envs.py --metaworld``). Sub-env ``i`` is seeded from
-(seed, i), so a batch is deterministic per seed.
+on 2 cores: see ``experiments/bench_mjx_envs.py --metaworld``). Sub-env ``i`` is lane
+``first_lane + i``, seeded from (seed, lane), so a batch is deterministic per seed, and lanes
+``k..k+m`` of a wide batch can be replayed by a narrow one with ``first_lane=k``. A reset depends
+only on the seed, not on earlier episodes (MetaWorld's reset ends in ``mj_resetData`` and redraws
+every placement from the reseeded generator; tested), so one env object can serve any lane.
 """
 from __future__ import annotations
 
@@ -166,17 +169,22 @@ class MetaWorldBatch:
     ``rollout(policy, seed)`` plays one full 500-step episode per sub-env.
     """
 
-    def __init__(self, task: str, n_envs: int, seed: int = 0, vectorization: str = "sync"):
+    def __init__(self, task: str, n_envs: int, seed: int = 0, vectorization: str = "sync",
+                 first_lane: int = 0):
         gym = _gym()
         if n_envs < 1:
             raise PrefMMTInputError(f"n_envs must be >= 1, got {n_envs}", field="n_envs")
+        if first_lane < 0:
+            raise PrefMMTInputError(f"first_lane must be >= 0, got {first_lane}", field="first_lane")
         if vectorization not in ("sync", "async"):
             raise PrefMMTInputError(f"unknown vectorization {vectorization!r}", field="vectorization",
                                     expected="'sync' or 'async'")
         self.task = canonical_metaworld_task(task)
         self.n_envs = int(n_envs)
         self.seed = int(seed)
-        makers = [functools.partial(make_metaworld_env, self.task, self.seed, i) for i in range(self.n_envs)]
+        self.first_lane = int(first_lane)
+        makers = [functools.partial(make_metaworld_env, self.task, self.seed, self.first_lane + i)
+                  for i in range(self.n_envs)]
         # We only step whole episodes and reset explicitly, so autoreset never fires.
         mode = gym.vector.AutoresetMode.NEXT_STEP
         if vectorization == "sync":
@@ -188,6 +196,13 @@ class MetaWorldBatch:
         self.episode_length = EPISODE_LENGTH
         self.observation_size = OBS_DIM
         self.action_size = ACT_DIM
+
+    def set_first_lane(self, first_lane: int) -> None:
+        """Make sub-env ``i`` lane ``first_lane + i`` from the next ``reset(seed)`` on."""
+        if first_lane < 0:
+            raise PrefMMTInputError(f"first_lane must be >= 0, got {first_lane}", field="first_lane")
+        self.first_lane = int(first_lane)
+        self.vec.set_attr("index", [self.first_lane + i for i in range(self.n_envs)])
 
     def reset(self, seed: Optional[int] = None) -> np.ndarray:
         if seed is not None:
