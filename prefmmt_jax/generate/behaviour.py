@@ -127,8 +127,9 @@ def load_bundle(task: str, folder) -> Bundle:
         raise PrefMMTInputError("bundle of another version or task", file=str(json_path), field="version/task",
                                 expected=f"version {BUNDLE_VERSION}, task {task}")
     actor = TanhGaussianPolicy(hidden_dims=tuple(meta["hidden_dims"]), action_dim=int(meta["act_dim"]))
+    # shapes only: an eager init of the network costs seconds on a CPU
     template = traverse_util.flatten_dict(
-        jax.device_get(actor.init_params(jax.random.PRNGKey(0), int(meta["obs_dim"]))), sep="/")
+        jax.eval_shape(lambda k: actor.init_params(k, int(meta["obs_dim"])), jax.random.PRNGKey(0)), sep="/")
     actors = {}
     with np.load(npz_path, allow_pickle=False) as z:
         for i in meta["stored_checkpoints"]:
