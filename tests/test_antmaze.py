@@ -465,3 +465,61 @@ def test_an_antmaze_build_holds_its_family_lock_and_gets_the_bundle_folder(tmp_p
                     bundle_folder=tmp_path / "bundles")
     assert out == {"antmaze-medium-play": {"hdf5": "x"}}
     assert seen == {"locked": True, "bundle_folder": tmp_path / "bundles"}
+
+
+def test_a_stopped_goal_reacher_run_resumes_from_its_last_checkpoint(tmp_path, monkeypatch):
+    """``train_low_level`` killed after its second checkpoint reruns only the chunks after it and
+    (``rl.sac``'s tests show a resumed run's numbers equal an uninterrupted one's); the resume file
+    goes once the run is done. A toy
+    29-obs / 8-action env stands in for the ant (SAC on the ant takes minutes on a CPU)."""
+    import dataclasses
+
+    from flax import struct
+
+    from prefmmt_jax.envs.base import Env, EnvState
+    from prefmmt_jax.generate import antmaze_policy
+    from prefmmt_jax.generate.antmaze import get_preset
+    from prefmmt_jax.rl import sac
+
+    @struct.dataclass
+    class Toy:
+        qpos: jax.Array
+        qvel: jax.Array
+
+    class ToyReacher(Env):
+        observation_size, action_size, episode_length = 29, 8, 20
+
+        def __init__(self, physics=None, episode_length=20):
+            pass
+
+        def reset(self, key):
+            key, carry = jax.random.split(key)
+            x = jax.random.uniform(key, (29,), minval=-1.0, maxval=1.0)
+            zero = jnp.zeros((), jnp.float32)
+            return EnvState(pipeline_state=Toy(qpos=x, qvel=jnp.zeros(1)), obs=x, reward=zero, done=zero, truncated=zero,
+                            metrics={}, info={"steps": jnp.zeros((), jnp.int32), "rng": carry})
+
+        def step(self, state, action):
+            x = state.pipeline_state.qpos.at[:8].add(0.1 * jnp.clip(action, -1.0, 1.0))
+            return state.replace(pipeline_state=Toy(qpos=x, qvel=jnp.zeros(1)), obs=x, reward=-jnp.abs(x[:8]).sum(),
+                                 info={**state.info, "steps": state.info["steps"] + 1})
+
+    monkeypatch.setattr(antmaze_policy, "GoalReachingAnt", ToyReacher)
+    preset = dataclasses.replace(get_preset("test-bundle"), sac_chunks=4)   # a checkpoint every chunk
+    key = jax.random.PRNGKey(3)
+    real, saved = sac.save_resume, []
+
+    def save_then_kill(path, state, meta):
+        real(path, state, meta)
+        saved.append(meta["chunks_done"])
+        if meta["chunks_done"] == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(sac, "save_resume", save_then_kill)
+    folder = tmp_path / "stopped"
+    with pytest.raises(KeyboardInterrupt):
+        antmaze_policy.train_low_level(preset, key, str(folder), progress=False)
+    assert (folder / "resume.npz").is_file()
+    _, record = antmaze_policy.train_low_level(preset, key, str(folder), progress=False)
+    assert saved == [1, 2, 3, 4]             # the rerun started after chunk 2
+    assert not (folder / "resume.npz").exists() and os.path.isfile(record["checkpoint"])

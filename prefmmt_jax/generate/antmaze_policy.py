@@ -114,14 +114,20 @@ def low_level_key(seed: int) -> jax.Array:
 
 def train_low_level(preset: AntMazePreset, key: jax.Array, out_dir: Optional[str] = None,
                     progress: bool = True):
-    """SAC on ``GoalReachingAnt``; returns (actor params, record dict)."""
+    """SAC on ``GoalReachingAnt``; returns (actor params, record dict). With ``out_dir``, a run
+    that was stopped resumes from its last checkpoint (``out_dir/resume.npz``; a file of another
+    run is refused)."""
     from prefmmt_jax.rl import sac as sac_lib
 
     env = GoalReachingAnt(physics=preset.physics(), episode_length=preset.goal_episode_length)
     checkpoint_every = max(1, preset.sac_chunks // 4)
+    resume_path = None if out_dir is None else os.path.join(out_dir, "resume.npz")
     state, records, _ = sac_lib.train_sac(env, preset.sac, preset.sac_hparams, key, n_chunks=preset.sac_chunks,
                                           checkpoint_every=checkpoint_every, checkpoint_dir=out_dir,
-                                          progress=progress, desc="antmaze goal reacher")
+                                          progress=progress, desc="antmaze goal reacher",
+                                          resume_path=resume_path)
+    if resume_path is not None and os.path.exists(resume_path):
+        os.remove(resume_path)     # the checkpoints hold what is kept; this file holds the buffer too
     best = max(records, key=lambda r: r.eval_return)
     params = state.actor_params
     if out_dir is not None and best.path is not None:
