@@ -157,56 +157,6 @@ def test_eval_goal_centres_and_bad_options():
         make_antmaze("medium", colour="red")
 
 
-def test_dataset_files_validate(tmp_path):
-    from prefmmt_jax.data.d4rl import load_d4rl_hdf5
-    from prefmmt_jax.data.labels import load_labels
-    from prefmmt_jax.generate.antmaze import ensure_antmaze_data, get_preset
-
-    preset = get_preset("test")
-    out = ensure_antmaze_data("antmaze-medium-diverse", "test", str(tmp_path), seed=0, progress=False)
-    assert not out["skipped"]
-    data = load_d4rl_hdf5(out["hdf5"])
-    n_episodes = preset.n_lanes * preset.episodes_per_lane
-    n = n_episodes * preset.episode_length
-    assert n_episodes >= 2
-    assert data["observations"].shape == (n, 29) and data["actions"].shape == (n, 8)
-    assert data["infos/goal"].shape == (n, 2)
-    assert data["infos/qpos"].shape == (n, 15) and data["infos/qvel"].shape == (n, 14)
-    assert np.all(np.abs(data["actions"]) <= 1.0)
-    timeouts = np.asarray(data["timeouts"], bool)
-    np.testing.assert_array_equal(np.flatnonzero(timeouts), np.arange(1, n_episodes + 1) * 1000 - 1)
-    # one commanded goal per episode; obs are qpos[:15] + qvel[:14] of the same row
-    goals = data["infos/goal"].reshape(n_episodes, 1000, 2)
-    assert np.all(goals == goals[:, :1])
-    assert not np.allclose(goals[0, 0], goals[1, 0])               # a new goal at each reset
-    np.testing.assert_allclose(data["observations"][:, :15], data["infos/qpos"], atol=1e-6)
-    np.testing.assert_allclose(data["observations"][:, 15:], data["infos/qvel"], atol=1e-6)
-    # within an episode, next_observations[t] == observations[t + 1]
-    within = ~timeouts[:-1]
-    np.testing.assert_allclose(data["next_observations"][:-1][within], data["observations"][1:][within], atol=1e-6)
-    with h5py.File(out["hdf5"], "r") as handle:
-        target = np.asarray(json.loads(handle.attrs["eval_target"]))
-        assert "NOT A GOAL REACHER" in handle.attrs["low_level_quality"]
-    assert np.all(target >= 20.0) and np.all(target <= 21.5)
-    dist = np.linalg.norm(data["next_observations"][:, :2] - target, axis=1)
-    np.testing.assert_array_equal(data["rewards"] == 1.0, dist <= 0.5)
-    np.testing.assert_array_equal(np.asarray(data["terminals"], bool), dist <= 0.5)
-    # labels: both teachers, PT's three files + our npz, same pairs
-    root = out["labels_root"]
-    assert out["labels"]["scripted"]["npz"] == os.path.join(root, "scripted", "antmaze-medium-diverse-v2.npz")
-    scripted = load_labels(os.path.join(root, "scripted", "antmaze-medium-diverse-v2.npz"))
-    synthetic = load_labels(os.path.join(root, "synthetic", "antmaze-medium-diverse-v2.npz"))
-    assert len(scripted.indices_1) == preset.n_pairs
-    np.testing.assert_array_equal(scripted.indices_1, synthetic.indices_1)
-    assert sorted(os.listdir(os.path.join(root, "scripted", "antmaze-medium-diverse-v2"))) == [
-        f"indices_2_num{preset.n_pairs}", f"indices_num{preset.n_pairs}", "label_human"]
-    # random actions never reach a target 20 m away: every scripted label is a tie (label_type 1)
-    np.testing.assert_array_equal(scripted.labels, np.full((preset.n_pairs, 2), 0.5, np.float32))
-    assert synthetic.metadata["markovian"] is False
-    # second call: found in the manifest, nothing rebuilt
-    assert ensure_antmaze_data("antmaze-medium-diverse", "test", str(tmp_path), seed=0, progress=False)["skipped"]
-
-
 def test_synthetic_teacher_prefers_progress():
     from prefmmt_jax.generate.antmaze import maze_progress_scores, path_distance
 
@@ -338,6 +288,67 @@ def test_bundle_records_the_checkpoint_and_loads_its_actor(bundle_builds, tmp_pa
     assert meta["sac_config"] == preset.sac.to_dict() and meta["hidden_dims"] == [16, 16]
     assert (meta["transitions"], meta["train_seconds"], meta["checkpoint_index"]) == (80, 3.5, 1)
     assert meta["version"] == 1 and meta["task"] == "antmaze-low-level" and len(digest) == 64
+
+
+def test_dataset_files_validate(bundle_builds):
+    """The files of a build (bundle A's, `test-bundle`: `test`'s physics, episodes and labels)."""
+    from prefmmt_jax.data.labels import load_labels
+    from prefmmt_jax.generate.antmaze import get_preset
+
+    preset = get_preset("test-bundle")
+    out, data = bundle_builds["a1"], bundle_builds["data_a"]
+    task_id = f"{BUNDLE_TASK}-v2"
+    n_episodes = preset.n_lanes * preset.episodes_per_lane
+    n = n_episodes * preset.episode_length
+    assert n_episodes >= 2
+    assert data["observations"].shape == (n, 29) and data["actions"].shape == (n, 8)
+    assert data["infos/goal"].shape == (n, 2)
+    assert data["infos/qpos"].shape == (n, 15) and data["infos/qvel"].shape == (n, 14)
+    assert np.all(np.abs(data["actions"]) <= 1.0)
+    timeouts = np.asarray(data["timeouts"], bool)
+    np.testing.assert_array_equal(np.flatnonzero(timeouts), np.arange(1, n_episodes + 1) * 1000 - 1)
+    # one commanded goal per episode; obs are qpos[:15] + qvel[:14] of the same row
+    goals = data["infos/goal"].reshape(n_episodes, 1000, 2)
+    assert np.all(goals == goals[:, :1])
+    assert not np.allclose(goals[0, 0], goals[1, 0])               # a new goal at each reset
+    np.testing.assert_allclose(data["observations"][:, :15], data["infos/qpos"], atol=1e-6)
+    np.testing.assert_allclose(data["observations"][:, 15:], data["infos/qvel"], atol=1e-6)
+    # within an episode, next_observations[t] == observations[t + 1]
+    within = ~timeouts[:-1]
+    np.testing.assert_allclose(data["next_observations"][:-1][within], data["observations"][1:][within], atol=1e-6)
+    with h5py.File(out["hdf5"], "r") as handle:
+        target = np.asarray(json.loads(handle.attrs["eval_target"]))
+        assert "NOT A GOAL REACHER" in handle.attrs["low_level_quality"]
+    assert np.all(target >= 20.0) and np.all(target <= 21.5)
+    dist = np.linalg.norm(data["next_observations"][:, :2] - target, axis=1)
+    np.testing.assert_array_equal(data["rewards"] == 1.0, dist <= 0.5)
+    np.testing.assert_array_equal(np.asarray(data["terminals"], bool), dist <= 0.5)
+    # labels: both teachers, PT's three files + our npz, same pairs
+    root = out["labels_root"]
+    assert out["labels"]["scripted"]["npz"] == os.path.join(root, "scripted", f"{task_id}.npz")
+    scripted = load_labels(os.path.join(root, "scripted", f"{task_id}.npz"))
+    synthetic = load_labels(os.path.join(root, "synthetic", f"{task_id}.npz"))
+    assert len(scripted.indices_1) == preset.n_pairs
+    np.testing.assert_array_equal(scripted.indices_1, synthetic.indices_1)
+    assert sorted(os.listdir(os.path.join(root, "scripted", task_id))) == [
+        f"indices_2_num{preset.n_pairs}", f"indices_num{preset.n_pairs}", "label_human"]
+    # an untrained actor never reaches a target 20 m away: every scripted label is a tie (label_type 1)
+    np.testing.assert_array_equal(scripted.labels, np.full((preset.n_pairs, 2), 0.5, np.float32))
+    assert synthetic.metadata["markovian"] is False
+
+
+def test_random_controller_is_uniform_and_keyed():
+    """The `test` preset's controller: uniform in [-1, 1]^8, a function of the key alone."""
+    from prefmmt_jax.generate.antmaze import get_preset, make_controller
+
+    act = make_controller(get_preset("test"))
+    keys = jax.random.split(jax.random.PRNGKey(0), 4000)
+    actions = np.asarray(jax.vmap(lambda k: act(None, jnp.zeros(29), jnp.zeros(2), k))(keys))
+    assert actions.shape == (4000, 8) and actions.min() >= -1.0 and actions.max() <= 1.0
+    np.testing.assert_allclose(actions.mean(axis=0), 0.0, atol=0.05)
+    np.testing.assert_allclose(actions.var(axis=0), 1 / 3, atol=0.03)              # uniform's variance
+    np.testing.assert_array_equal(act(None, jnp.ones(29), jnp.ones(2), keys[0]), actions[0])
+    assert not np.allclose(actions[0], actions[1])
 
 
 def test_missing_bundle_is_one_clear_error(tmp_path):

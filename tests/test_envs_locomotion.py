@@ -2,6 +2,8 @@
 
 Each jitted function is compiled once per module (MJX compiles in ~20 s per function on CPU).
 """
+import functools
+
 import numpy as np
 import pytest
 
@@ -22,7 +24,8 @@ PARITY_TOL = {"hopper": 1e-3, "walker2d": 3e-3}
 GYM_IDS = {"hopper": "Hopper-v5", "walker2d": "Walker2d-v5"}
 
 
-def _parity_rollout(env):
+def _rollout_fn(env):
+    """``roll(qpos, qvel, actions) -> (obs_0, (obs, reward, done) per step)``, open loop, jitted."""
     @jax.jit
     def roll(qpos, qvel, actions):
         state = env.reset_to(qpos, qvel, jax.random.PRNGKey(0))
@@ -36,6 +39,20 @@ def _parity_rollout(env):
     return roll
 
 
+@functools.lru_cache(maxsize=None)
+def _parity_rollout(name):
+    """The default env's rollout, compiled once a process (the line-search test reuses hopper's)."""
+    return _rollout_fn(make_env(name))
+
+
+def _parity_inputs(name, n_actions):
+    rng = np.random.default_rng(123)
+    env = make_env(name)
+    qpos = np.asarray(env.init_qpos) + rng.uniform(-5e-3, 5e-3, env.nq)
+    qvel = rng.uniform(-5e-3, 5e-3, env.nv)
+    return qpos, qvel, rng.uniform(-1, 1, (PARITY_STEPS, n_actions))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["hopper", "walker2d"])
 def test_parity_with_gymnasium_v5_in_v3_mode(name):
@@ -45,13 +62,12 @@ def test_parity_with_gymnasium_v5_in_v3_mode(name):
     ref = gym.make(GYM_IDS[name], xml_file=gymnasium_asset(env.config.xml_file),
                    terminate_when_unhealthy=True, exclude_current_positions_from_observation=True).unwrapped
     ref.reset(seed=0)
-    rng = np.random.default_rng(123)
-    qpos = ref.init_qpos + rng.uniform(-5e-3, 5e-3, ref.model.nq)
-    qvel = ref.init_qvel + rng.uniform(-5e-3, 5e-3, ref.model.nv)
-    actions = rng.uniform(-1, 1, (PARITY_STEPS, env.action_size))
+    np.testing.assert_array_equal(ref.init_qpos, np.asarray(env.init_qpos))
+    np.testing.assert_array_equal(ref.init_qvel, 0.0)
+    qpos, qvel, actions = _parity_inputs(name, env.action_size)
 
     obs0, (obs, rew, done) = jax.device_get(
-        _parity_rollout(env)(jnp.asarray(qpos), jnp.asarray(qvel), jnp.asarray(actions, jnp.float32)))
+        _parity_rollout(name)(*(jnp.asarray(x, jnp.float32) for x in (qpos, qvel, actions))))
 
     ref.set_state(qpos, qvel)
     np.testing.assert_allclose(obs0, ref._get_obs(), atol=1e-6)
@@ -95,20 +111,12 @@ def hopper_scenario():
     return base, env, scenario, runs
 
 
-def test_vmap_wrapper_shapes():
-    base = make_locomotion("hopper")
-    env = VmapWrapper(AutoReset(EpisodeLimit(base, LIMIT)), batch_size=4)
-    s = jax.eval_shape(env.reset, jax.random.PRNGKey(0))       # traces, no compile
-    assert s.obs.shape == (4, 11) and s.reward.shape == s.done.shape == s.truncated.shape == (4,)
-    assert s.info["steps"].shape == (4,) and s.info["final_obs"].shape == (4, 11)
-    assert s.pipeline_state.qpos.shape == (4, 6)
-    s1 = jax.eval_shape(env.step, s, jax.ShapeDtypeStruct((4, 3), jnp.float32))
-    assert s1.obs.shape == (4, 11) and s1.reward.shape == (4,)
+def test_sizes_through_the_wrappers():
+    """The wrappers report the env's sizes (their shapes under vmap: test_envs_wrappers.py)."""
+    env = VmapWrapper(AutoReset(EpisodeLimit(make_locomotion("hopper"), LIMIT)), batch_size=4)
     assert env.observation_size == 11 and env.action_size == 3 and env.episode_length == LIMIT
     w = make_locomotion("walker2d")
     assert (w.observation_size, w.action_size, w.episode_length) == (17, 6, 1000)
-    batched_keys = VmapWrapper(base).reset
-    assert jax.eval_shape(batched_keys, jax.random.split(jax.random.PRNGKey(0), 3)).obs.shape == (3, 11)
 
 
 @pytest.mark.slow
@@ -228,22 +236,13 @@ def test_warp_contact_buffer_holds_every_pose():
 
 
 def test_short_line_search_keeps_the_trajectories():
-    """The default 8 line-search steps give the XML's 50-step physics bit for bit: MJX computes all
-    of them under vmap, but the search has converged long before (the solver settings reaching the
-    model are checked above)."""
-    lanes, steps = 4, 60
-    actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, lanes, 3), minval=-1.0, maxval=1.0)
-
-    def rollout(ls):
-        env = make_locomotion("hopper", solver=MjxSolverConfig(ls_iterations=ls))
-
-        def body(state, action):
-            state = jax.vmap(env.step)(state, action)
-            return state, state.pipeline_state.qpos
-
-        @jax.jit     # the reset inside the program: run op by op, a vmapped MJX reset takes a minute
-        def run(key, a):
-            return jax.lax.scan(body, jax.vmap(env.reset)(jax.random.split(key, lanes)), a)[1]
-        return np.asarray(run(jax.random.PRNGKey(0), actions))
-
-    np.testing.assert_array_equal(rollout(8), rollout(None))
+    """The default 8 line-search steps give the XML's 50-step physics bit for bit on the parity
+    rollout (60 steps of random actions): the search has converged long before. A lane's result
+    does not depend on the batch it is vmapped in, so one lane shows what a batch computes (the
+    solver settings reaching the model are checked above)."""
+    xml = make_locomotion("hopper", solver=MjxSolverConfig(ls_iterations=None))
+    assert xml.mj_model.opt.ls_iterations == 50 and make_env("hopper").mj_model.opt.ls_iterations == 8
+    inputs = [jnp.asarray(x, jnp.float32) for x in _parity_inputs("hopper", 3)]
+    short = jax.device_get(_parity_rollout("hopper")(*inputs))
+    full = jax.device_get(_rollout_fn(xml)(*inputs))
+    jax.tree_util.tree_map(np.testing.assert_array_equal, short, full)

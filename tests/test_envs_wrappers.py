@@ -1,4 +1,5 @@
-"""Wrappers on a tiny pure-JAX env: AutoReset's lane select (MJX's Warp backend) equals its cond."""
+"""Wrappers on a tiny pure-JAX env: their shapes under vmap; AutoReset's lane select (MJX's Warp
+backend) equals its cond."""
 from typing import Any
 
 import jax
@@ -57,6 +58,20 @@ class Drift(Env):
         info = {"steps": state.info["steps"] + 1, "rng": carry}
         return state.replace(pipeline_state=physics, obs=physics.position, reward=physics.position[0], done=done,
                              info=info)
+
+
+def test_vmap_wrapper_shapes():
+    env = VmapWrapper(AutoReset(EpisodeLimit(Drift("jax"), 5)), batch_size=4)
+    s = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    assert s.obs.shape == (4, 1) and s.reward.shape == s.done.shape == s.truncated.shape == (4,)
+    assert s.info["steps"].shape == (4,) and s.info["final_obs"].shape == (4, 1)
+    assert s.pipeline_state.position.shape == (4, 1)
+    s1 = jax.eval_shape(env.step, s, jax.ShapeDtypeStruct((4, 1), jnp.float32))
+    assert s1.obs.shape == (4, 1) and s1.reward.shape == (4,) and s1.info["final_obs"].shape == (4, 1)
+    assert env.observation_size == 1 and env.action_size == 1 and env.episode_length == 5
+    # without batch_size: vmapped over the keys it is given
+    batched_keys = VmapWrapper(Drift("jax")).reset
+    assert jax.eval_shape(batched_keys, jax.random.split(jax.random.PRNGKey(0), 3)).obs.shape == (3, 1)
 
 
 def test_warp_lane_select_equals_the_cond():

@@ -145,10 +145,9 @@ PRESETS["paper"] = dataclasses.replace(
     PRESETS["full"], name="paper", controller="bundle",
     low_level_quality="SAC goal reacher of the full preset's settings (2M transitions), read from the "
                       "committed bundle behaviour_policies/paper/antmaze-low-level.npz")
-# `test`'s physics and labels with a tiny actor read from a bundle (the tests write it); one
-# episode, as the tests build it three times
+# `test`'s physics, episodes and labels with a tiny actor read from a bundle (the tests write it)
 PRESETS["test-bundle"] = dataclasses.replace(
-    PRESETS["test"], name="test-bundle", controller="bundle", episodes_per_lane=1,
+    PRESETS["test"], name="test-bundle", controller="bundle",
     sac=SACConfig(n_envs=2, buffer_rows=100, batch_size=16, hidden_dims=(16, 16), steps_per_chunk=20,
                   updates_per_step=1, random_steps=10, learning_starts=40, episode_length=50),
     sac_chunks=2, goal_episode_length=50,
