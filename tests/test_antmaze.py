@@ -421,6 +421,20 @@ def test_bundle_cli_refuses_other_sac_settings_and_missing_files(tmp_path, capsy
     assert not (tmp_path / "out").exists()
 
 
+def test_export_names_the_device_its_checkpoint_records(tmp_path, capsys):
+    from prefmmt_jax.generate.antmaze import get_preset, load_low_level
+
+    preset = get_preset("test-bundle")
+    ckpt, _ = _checkpoint(tmp_path / "sac", preset, 1)
+    with open(ckpt + ".json", encoding="utf-8") as handle:
+        record = json.load(handle)
+    with open(ckpt + ".json", "w", encoding="utf-8") as handle:
+        json.dump({**record, "device": "gpu:NVIDIA H100 80GB HBM3 x1"}, handle)
+    code, _ = _export(capsys, ckpt, tmp_path / "out")
+    assert code == 0
+    assert load_low_level(preset, tmp_path / "out")[1]["device"] == "gpu:NVIDIA H100 80GB HBM3 x1"
+
+
 def test_bundle_cli_train_exports_the_best_checkpoint(tmp_path, monkeypatch, capsys):
     """``train`` runs ``train_low_level`` at the preset's settings into ``<root>/sac/antmaze-low-level``
     and exports the checkpoint it names (faked here: SAC on the ant takes minutes on a CPU)."""

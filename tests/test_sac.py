@@ -130,6 +130,15 @@ def test_checkpoint_round_trip(trained):
     np.testing.assert_allclose(actor.deterministic(params, obs), actor.deterministic(state.actor_params, obs))
     with pytest.raises(PrefMMTInputError, match="act_dim 2"):
         sac.load_actor_params(records[-1].path, 3, 2, CONFIG.hidden_dims)
+    # the record beside it: what the run was and where it ran (an exported bundle quotes both)
+    import json
+
+    from prefmmt_jax.provenance import device_kind
+
+    with open(records[-1].path + ".json", encoding="utf-8") as handle:
+        record = json.load(handle)
+    assert record["config"] == CONFIG.to_dict() and record["device"] == device_kind()
+    assert (record["index"], record["eval_return"]) == (records[-1].index, records[-1].eval_return)
 
 
 def test_rollout_modes_and_determinism():

@@ -38,6 +38,7 @@ import numpy as np
 from prefmmt_jax.envs.base import Env, EnvState
 from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.finite import check_finite_metrics, check_finite_scores
+from prefmmt_jax.provenance import device_kind
 from prefmmt_jax.rl.networks import TanhGaussianPolicy  # noqa: F401  (re-exported)
 from prefmmt_jax.rl.sac_checkpoint import (agent_arrays, load_actor_params, load_resume,  # noqa: F401
                                            save_agent, save_resume)
@@ -125,7 +126,8 @@ def train_sac(env: Env, config: SACConfig, hparams: SACHparams, key: jax.Array, 
                 rec.path = path
                 save_agent(path, state, {**dataclasses.asdict(rec), "config": config.to_dict(),
                                          "hparams": {k: float(v) for k, v in
-                                                     dataclasses.asdict(hparams).items()}})
+                                                     dataclasses.asdict(hparams).items()},
+                                         "device": device_kind()})   # an exported bundle names it
             records.append(rec)
             if resume_path is not None:   # first: a kill from here on loses no chunk
                 save_resume(resume_path, state, {
