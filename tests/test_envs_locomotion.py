@@ -45,12 +45,12 @@ def _parity_rollout(name):
     return _rollout_fn(make_env(name))
 
 
-def _parity_inputs(name, n_actions):
+def _parity_inputs(env):
+    """A start near the env's initial pose and PARITY_STEPS random actions."""
     rng = np.random.default_rng(123)
-    env = make_env(name)
     qpos = np.asarray(env.init_qpos) + rng.uniform(-5e-3, 5e-3, env.nq)
     qvel = rng.uniform(-5e-3, 5e-3, env.nv)
-    return qpos, qvel, rng.uniform(-1, 1, (PARITY_STEPS, n_actions))
+    return qpos, qvel, rng.uniform(-1, 1, (PARITY_STEPS, env.action_size))
 
 
 @pytest.mark.slow
@@ -64,7 +64,7 @@ def test_parity_with_gymnasium_v5_in_v3_mode(name):
     ref.reset(seed=0)
     np.testing.assert_array_equal(ref.init_qpos, np.asarray(env.init_qpos))
     np.testing.assert_array_equal(ref.init_qvel, 0.0)
-    qpos, qvel, actions = _parity_inputs(name, env.action_size)
+    qpos, qvel, actions = _parity_inputs(env)
 
     obs0, (obs, rew, done) = jax.device_get(
         _parity_rollout(name)(*(jnp.asarray(x, jnp.float32) for x in (qpos, qvel, actions))))
@@ -240,9 +240,9 @@ def test_short_line_search_keeps_the_trajectories():
     rollout (60 steps of random actions): the search has converged long before. A lane's result
     does not depend on the batch it is vmapped in, so one lane shows what a batch computes (the
     solver settings reaching the model are checked above)."""
-    xml = make_locomotion("hopper", solver=MjxSolverConfig(ls_iterations=None))
-    assert xml.mj_model.opt.ls_iterations == 50 and make_env("hopper").mj_model.opt.ls_iterations == 8
-    inputs = [jnp.asarray(x, jnp.float32) for x in _parity_inputs("hopper", 3)]
+    xml, default = make_locomotion("hopper", solver=MjxSolverConfig(ls_iterations=None)), make_env("hopper")
+    assert xml.mj_model.opt.ls_iterations == 50 and default.mj_model.opt.ls_iterations == 8
+    inputs = [jnp.asarray(x, jnp.float32) for x in _parity_inputs(default)]
     short = jax.device_get(_parity_rollout("hopper")(*inputs))
     full = jax.device_get(_rollout_fn(xml)(*inputs))
     jax.tree_util.tree_map(np.testing.assert_array_equal, short, full)

@@ -124,9 +124,8 @@ def train_sac(env: Env, config: SACConfig, hparams: SACHparams, key: jax.Array, 
             if checkpoint_dir is not None:
                 path = os.path.join(checkpoint_dir, f"ckpt_{rec.index:04d}.msgpack")
                 rec.path = path
-                save_agent(path, state, {**dataclasses.asdict(rec), "config": config.to_dict(),
-                                         "hparams": {k: float(v) for k, v in
-                                                     dataclasses.asdict(hparams).items()},
+                save_agent(path, state, {**dataclasses.asdict(rec), "config": run["config"],
+                                         "hparams": run["hparams"],
                                          "device": device_kind()})   # an exported bundle names it
             records.append(rec)
             if resume_path is not None:   # first: a kill from here on loses no chunk
