@@ -12,7 +12,7 @@ import pytest
 
 from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.rl import iql
-from prefmmt_jax.rl.replay import iql_dataset
+from prefmmt_jax.rl.replay import iql_dataset, sample_batch
 
 TINY = iql.IQLConfig(hidden_dims=(32, 32), batch_size=64, max_steps=2000)
 
@@ -52,6 +52,51 @@ def test_awr_weights_and_loss_hand_values():
     np.testing.assert_allclose(w, [math.exp(1.5), 1.0, 100.0], rtol=1e-6)  # exp(6) = 403 -> 100
     loss = iql.awr_actor_loss(jnp.array([-1.0, -2.0, -0.5]), w)
     np.testing.assert_allclose(loss, (math.exp(1.5) * 1.0 + 2.0 + 50.0) / 3.0, rtol=1e-6)
+
+
+def test_one_update_follows_the_iql_equations():
+    """One update against IQL's equations on the update's own minibatch: V's expectile loss towards
+    the smaller target critic, the critic's target r + discount * mask * V_new(s'), the actor's AWR
+    weights from V_new, and the target critic's Polyak step towards the updated critic."""
+    cfg = iql.IQLConfig(hidden_dims=(16, 16), batch_size=48, max_steps=100)
+    hp = iql.IQLHparams.locomotion(tau=0.2)
+    qdata = small_dataset(n=64)
+    qdata["terminals"] = (np.arange(64) % 2).astype(np.float32)  # half the masks are 0
+    data = iql_dataset(qdata)
+    s0 = iql.init_state(cfg, hp, jax.random.PRNGKey(3), 3, 2)
+    # targets unlike the critic, so that which critic and which side of the Polyak step show
+    noise = jax.random.split(jax.random.PRNGKey(4), len(jax.tree_util.tree_leaves(s0.critic.params)))
+    leaves, treedef = jax.tree_util.tree_flatten(s0.critic.params)
+    s0 = s0.replace(target_critic_params=jax.tree_util.tree_unflatten(
+        treedef, [x + 0.3 * jax.random.normal(k, x.shape) for x, k in zip(leaves, noise)]))
+    s1, metrics = iql.update_step(s0, data)
+
+    _, sample_key, _ = jax.random.split(s0.key, 3)  # the update's own minibatch
+    b = sample_batch(data, sample_key, cfg.batch_size)
+    critic, value, actor = iql.critic_def(cfg), iql.value_def(cfg), iql.actor_def(cfg, 2)
+    q_target = np.asarray(critic.apply({"params": s0.target_critic_params}, b["observations"],
+                                       b["actions"])).min(axis=0)
+    diff = q_target - np.asarray(value.apply({"params": s0.value.params}, b["observations"]))
+    assert (diff > 0).any() and (diff < 0).any()
+    np.testing.assert_allclose(metrics["value_loss"], np.mean(np.where(diff > 0, 0.7, 0.3) * diff ** 2),
+                               rtol=1e-5)
+
+    v_new = np.asarray(value.apply({"params": s1.value.params}, b["observations"]))
+    next_v = np.asarray(value.apply({"params": s1.value.params}, b["next_observations"]))
+    assert 0 < np.asarray(b["masks"]).sum() < cfg.batch_size
+    target = np.asarray(b["rewards"]) + 0.99 * np.asarray(b["masks"]) * next_v
+    qs = np.asarray(critic.apply({"params": s0.critic.params}, b["observations"], b["actions"]))
+    np.testing.assert_allclose(metrics["critic_loss"], np.mean(((qs - target) ** 2).sum(axis=0)), rtol=1e-5)
+
+    weights = np.minimum(np.exp((q_target - v_new) * 3.0), 100.0)
+    log_probs = np.asarray(actor.log_prob(s0.actor.params, b["observations"], b["actions"]))
+    np.testing.assert_allclose(metrics["actor_loss"], -np.mean(weights * log_probs), rtol=1e-5)
+
+    expected_target = jax.tree_util.tree_map(lambda new, old: 0.2 * new + 0.8 * old,
+                                             s1.critic.params, s0.target_critic_params)
+    for got, want in zip(jax.tree_util.tree_leaves(s1.target_critic_params),
+                         jax.tree_util.tree_leaves(expected_target)):
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
 
 
 def test_actor_cosine_schedule():
