@@ -139,6 +139,11 @@ def test_causality(name):
     past_act = _rewards(name, obs, act.at[:, 0].multiply(-1.0), timesteps, mask)
     assert np.min(np.abs(past_obs[:, t] - base[:, t])) > 1e-5
     assert np.min(np.abs(past_act[:, t] - base[:, t])) > 1e-5
+    # So does the present: r̂_t reads s_t and a_t (PT: at the state token, which follows a_t).
+    now_obs = _rewards(name, obs.at[:, t].add(3.0), act, timesteps, mask)
+    now_act = _rewards(name, obs, act.at[:, t].multiply(-1.0), timesteps, mask)
+    assert np.min(np.abs(now_obs[:, t] - base[:, t])) > 1e-5
+    assert np.min(np.abs(now_act[:, t] - base[:, t])) > 1e-5
 
 
 def test_pt_weighted_sum_is_bidirectional_but_rewards_are_causal():
@@ -260,6 +265,43 @@ def _layer_norm(x, p, eps):
 
 def _dense(x, p):
     return x @ p["kernel"] + p["bias"]
+
+
+@pytest.mark.parametrize("name", ["PT", "PrefMMT"])
+def test_input_tokens_by_hand(name):
+    """The tokens after the input LayerNorm, against numpy: state and action embeddings, each plus
+    the learned timestep embedding, normalised. PT interleaves them as [a_1, s_1, a_2, s_2, ...] (PT's
+    token order); PrefMMT stacks them as two streams [2, B, T, d], state first, one LayerNorm each."""
+    import flax.linen as nn
+
+    compiled = _model(name)
+    obs, act, timesteps, mask = _batch(seed=12)
+    timesteps = timesteps.at[1].set(jnp.arange(T, 0, -1, dtype=jnp.int32))  # rows differ in time
+
+    def tokens_in(variables, *batch):
+        seen = []
+
+        def record(next_fun, args, kwargs, context):
+            if isinstance(context.module, nn.Dropout) and not seen:
+                seen.append(args[0])  # the embedding dropout's input: the input LayerNorm's output
+            return next_fun(*args, **kwargs)
+
+        with nn.intercept_methods(record):
+            compiled.model.apply(variables, *batch, train=False)
+        return seen[0]
+
+    got = np.asarray(jax.jit(tokens_in)(compiled.variables, obs, act, timesteps, mask))
+    p = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), compiled.variables["params"])
+    time = p["timestep_embedding"]["embedding"][np.asarray(timesteps)]
+    state_tokens = _dense(np.asarray(obs, np.float64), p["state_embedding"]) + time
+    action_tokens = _dense(np.asarray(act, np.float64), p["action_embedding"]) + time
+    eps = compiled.model.config.layer_norm_eps
+    if name == "PT":
+        want = _layer_norm(np.stack([action_tokens, state_tokens], axis=2).reshape(B, 2 * T, -1), p["input_ln"], eps)
+    else:
+        want = np.stack([_layer_norm(x, jax.tree_util.tree_map(lambda leaf: leaf[m], p["input_ln"]), eps)
+                         for m, x in enumerate((state_tokens, action_tokens))])
+    np.testing.assert_allclose(got, want, atol=1e-4)
 
 
 def test_cross_modal_layer_by_hand():
