@@ -6,7 +6,7 @@ from prefmmt_jax.data.d4rl import dones_float
 from prefmmt_jax.data.labels import PreferenceLabels
 from prefmmt_jax.data.queries import (EpisodeCrossingWarning, crossing_report, make_pair_batch,
                                       sample_query_pairs)
-from prefmmt_jax.data.teacher import scripted_labels
+from prefmmt_jax.data.teacher import scripted_labels, segment_returns
 from prefmmt_jax.errors import PrefMMTInputError
 
 
@@ -146,6 +146,9 @@ def test_scripted_teacher_tie_rules_hand_computed():
     rewards = np.array([1, 2, 3, 4, 0, 0, 0, 10, 0.5, 0.25], np.float32)
     idx1, idx2 = np.array([0, 2, 4, 5, 8]), np.array([2, 0, 5, 4, 7])
     # T=2 sums: seg1 = [3, 7, 0, 0, 0.75], seg2 = [7, 3, 0, 0, 10.5]
+    np.testing.assert_array_equal(segment_returns(rewards, idx1, 2), [3, 7, 0, 0, 0.75])
+    np.testing.assert_array_equal(segment_returns(rewards, idx2, 2), [7, 3, 0, 0, 10.5])
+    np.testing.assert_array_equal(segment_returns(rewards, [0, 6], 4), [10, 10.75])
     np.testing.assert_array_equal(scripted_labels(rewards, idx1, idx2, 2, tie="segment1"),
                                   [[0, 1], [1, 0], [1, 0], [1, 0], [0, 1]])
     np.testing.assert_array_equal(scripted_labels(rewards, idx1, idx2, 2, tie="half"),
