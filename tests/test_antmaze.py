@@ -402,10 +402,33 @@ def test_paper_preset_is_full_with_its_goal_reacher_from_the_bundle(tmp_path, mo
     assert seen["task"] == BUNDLE_TASK and seen["preset"] is paper and seen["preset"].transitions == 1_000_000
     jax.tree_util.tree_map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)),
                            seen["params"], actor)
-    # through the Table 1 entry point, with the committed folder: a missing bundle, never an unknown preset
-    if not (preset_bundle_folder("paper") / "antmaze-low-level.npz").is_file():
-        with pytest.raises(PrefMMTInputError, match="goal-reacher bundle not found"):
-            ensure_task_data(BUNDLE_TASK, "paper", str(tmp_path / "cache"), progress=False)
+    # through the Table 1 entry point: the committed bundle
+    seen.clear()
+    with pytest.raises(KeyboardInterrupt):
+        ensure_task_data(BUNDLE_TASK, "paper", str(tmp_path / "cache2"), progress=False)
+    jax.tree_util.tree_map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)),
+                           seen["params"], antmaze.load_low_level(paper)[0])
+
+
+def test_committed_goal_reacher_is_a_trained_paper_preset_actor():
+    """The committed goal reacher loads at the paper preset's SAC settings and sizes, has the
+    parameter tree of a fresh actor, gives bounded actions, and is trained (a random actor's
+    evaluation return is about 0, the committed one's above 300)."""
+    from prefmmt_jax.generate import antmaze
+    from prefmmt_jax.rl.networks import TanhGaussianPolicy
+
+    paper = antmaze.get_preset("paper")
+    params, meta, digest = antmaze.load_low_level(paper)
+    fresh = TanhGaussianPolicy(hidden_dims=paper.sac.hidden_dims, action_dim=8).init_params(jax.random.PRNGKey(0), 29)
+    assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(fresh)
+    jax.tree_util.tree_map(lambda x, y: np.testing.assert_equal(np.shape(x), np.shape(y)), params, fresh)
+    assert meta["preset"] == "paper"
+    assert meta["transitions"] == paper.sac_chunks * paper.sac.n_envs * paper.sac.steps_per_chunk  # 2.05M
+    assert meta["eval_return"] > 300 and len(digest) == 64
+    policy = TanhGaussianPolicy(hidden_dims=paper.sac.hidden_dims, action_dim=8)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (16, 29))
+    actions = np.asarray(policy.deterministic(params, obs))
+    assert actions.shape == (16, 8) and np.all(np.abs(actions) <= 1.0) and np.std(actions) > 0.05
 
 
 def test_bundle_cli_refuses_other_sac_settings_and_missing_files(tmp_path, capsys):
