@@ -419,13 +419,13 @@ def test_committed_goal_reacher_is_a_trained_paper_preset_actor():
 
     paper = antmaze.get_preset("paper")
     params, meta, digest = antmaze.load_low_level(paper)
-    fresh = TanhGaussianPolicy(hidden_dims=paper.sac.hidden_dims, action_dim=8).init_params(jax.random.PRNGKey(0), 29)
+    policy = TanhGaussianPolicy(hidden_dims=paper.sac.hidden_dims, action_dim=8)
+    fresh = policy.init_params(jax.random.PRNGKey(0), 29)
     assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(fresh)
     jax.tree_util.tree_map(lambda x, y: np.testing.assert_equal(np.shape(x), np.shape(y)), params, fresh)
     assert meta["preset"] == "paper"
     assert meta["transitions"] == paper.sac_chunks * paper.sac.n_envs * paper.sac.steps_per_chunk  # 2.05M
     assert meta["eval_return"] > 300 and len(digest) == 64
-    policy = TanhGaussianPolicy(hidden_dims=paper.sac.hidden_dims, action_dim=8)
     obs = jax.random.normal(jax.random.PRNGKey(1), (16, 29))
     actions = np.asarray(policy.deterministic(params, obs))
     assert actions.shape == (16, 8) and np.all(np.abs(actions) <= 1.0) and np.std(actions) > 0.05

@@ -267,6 +267,11 @@ def _dense(x, p):
     return x @ p["kernel"] + p["bias"]
 
 
+def _stream(tree, m):
+    """Stream m's slice of per-stream (nn.vmap-ed) parameters."""
+    return jax.tree_util.tree_map(lambda leaf: leaf[m], tree)
+
+
 @pytest.mark.parametrize("name", ["PT", "PrefMMT"])
 def test_input_tokens_by_hand(name):
     """The tokens after the input LayerNorm, against numpy: state and action embeddings, each plus
@@ -299,7 +304,7 @@ def test_input_tokens_by_hand(name):
     if name == "PT":
         want = _layer_norm(np.stack([action_tokens, state_tokens], axis=2).reshape(B, 2 * T, -1), p["input_ln"], eps)
     else:
-        want = np.stack([_layer_norm(x, jax.tree_util.tree_map(lambda leaf: leaf[m], p["input_ln"]), eps)
+        want = np.stack([_layer_norm(x, _stream(p["input_ln"], m), eps)
                          for m, x in enumerate((state_tokens, action_tokens))])
     np.testing.assert_allclose(got, want, atol=1e-4)
 
@@ -324,12 +329,9 @@ def test_cross_modal_layer_by_hand():
     x = np.asarray(streams, np.float64)
     ok = np.asarray(allowed)[:, 0]  # [B, Tq, Tk]
 
-    def stream(tree, m):
-        return jax.tree_util.tree_map(lambda leaf: leaf[m], tree)
-
-    normed = [_layer_norm(x[m], stream(p["ln"], m), eps) for m in range(2)]
+    normed = [_layer_norm(x[m], _stream(p["ln"], m), eps) for m in range(2)]
     for m in range(2):  # m: the query stream; keys/values come from the other one
-        attn = stream(p["cross"], m)
+        attn = _stream(p["cross"], m)
         split = lambda y: y.reshape(B, T, heads, d // heads)
         q, k, v = (split(_dense(normed[src], attn[name])) for src, name in
                    ((m, "query"), (1 - m, "key"), (1 - m, "value")))
@@ -340,8 +342,8 @@ def test_cross_modal_layer_by_hand():
         np.testing.assert_allclose(np.asarray(weights[m]), w, atol=1e-5)
         z = _dense(np.einsum("bhqk,bkhd->bqhd", w, v).reshape(B, T, d), attn["out"])
         y = x[m] + z
-        mlp = stream(p["mlp"], m)
-        h = _layer_norm(y, stream(p["ln_mlp"], m), eps)
+        mlp = _stream(p["mlp"], m)
+        h = _layer_norm(y, _stream(p["ln_mlp"], m), eps)
         y = y + _dense(np.maximum(_dense(h, mlp["fc"]), 0.0), mlp["proj"])
         np.testing.assert_allclose(np.asarray(out[m]), y, atol=1e-4)
 

@@ -1,6 +1,7 @@
 """SAC on a tiny pure-JAX env: it learns, its buffer exports as D4RL rows, checkpoints round-trip,
 a killed run resumes with the same numbers."""
 import dataclasses
+import json
 import os
 
 import jax
@@ -11,6 +12,7 @@ from flax import struct
 
 from prefmmt_jax.envs.base import Env, EnvState
 from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.provenance import device_kind
 from prefmmt_jax.rl import sac
 
 
@@ -131,10 +133,6 @@ def test_checkpoint_round_trip(trained):
     with pytest.raises(PrefMMTInputError, match="act_dim 2"):
         sac.load_actor_params(records[-1].path, 3, 2, CONFIG.hidden_dims)
     # the record beside it: what the run was and where it ran (an exported bundle quotes both)
-    import json
-
-    from prefmmt_jax.provenance import device_kind
-
     with open(records[-1].path + ".json", encoding="utf-8") as handle:
         record = json.load(handle)
     assert record["config"] == CONFIG.to_dict() and record["device"] == device_kind()
