@@ -235,6 +235,34 @@ def test_runner_analyses_every_trained_reward_model_and_prints_it_first(tmp_path
     assert "| PT | 2 | 0.75 ± 0.05 | 0.50 ± 0.10 | n/a |" in pref
 
 
+def test_outputs_take_the_analysis_this_run_made_from_memory(tmp_path):
+    """The report the analysis stage returns reaches preferences.md without a trip through disk: a
+    stand-in that writes nothing is still shown, and it wins over an older report file of the task."""
+    import dataclasses
+    from prefmmt_jax.table1.locations import analysis_dir, reward_fingerprint
+
+    cfg = small_config(tmp_path, tasks=("hopper-medium-replay",), methods=("IQL", "PT"))
+    stages, _, _ = counting_stages()
+
+    def report(cfg_, accuracy):
+        return {"title": "analysis of hopper-medium-replay", "pairs": "9 pairs", "indecision_band": 0.1,
+                "context": {"reward_fingerprint": reward_fingerprint(cfg_, "hopper-medium-replay"),
+                            "preset": cfg_.preset}, "figure": "preferences.png", "teachers": {"synthetic": {}},
+                "models": {"PT": {"summary": {"synthetic": {"n_seeds": 2, "accuracy": accuracy,
+                                                            "accuracy_std": 0.05, "cor": 0.5, "cor_std": 0.1}}}}}
+
+    old = analysis_dir(cfg, "hopper-medium-replay") / "preferences.json"
+    old.parent.mkdir(parents=True, exist_ok=True)
+    old.write_text(json.dumps(report(cfg, 0.25)))
+    run_table1(cfg, dataclasses.replace(stages, analyze_rewards=lambda cfg_, *a, **k: report(cfg_, 0.75)),
+               progress=False, log=lambda *_: None, write_outputs=write_outputs_for)
+    pref = (pathlib.Path(cfg.results_dir) / "preferences.md").read_text()
+    assert "| PT | 2 | 0.75 ± 0.05 |" in pref and "0.25 ± 0.05" not in pref
+    # a later render-only pass (no run) reads what is on disk
+    write_outputs_for(cfg, [], log=lambda *_: None)
+    assert "0.25 ± 0.05" in (pathlib.Path(cfg.results_dir) / "preferences.md").read_text()
+
+
 def test_output_context_names_the_references_of_each_task(tmp_path):
     """Generated locomotion rows are normalised with the references measured in our envs (from the
     data cache), D4RL rows with D4RL's; MetaWorld is a success rate."""

@@ -1,10 +1,12 @@
 """What a Table 1 run writes and prints: the preference-analysis headline first, then the IQL table.
 
-``write_outputs_for(cfg, records)`` (what the CLI calls after a run): ``write_outputs`` and, under the
-paper's protocol (preset paper), ``measured.md`` / ``.json``. ``write_outputs(cfg, records)``:
-- ``preferences.md``: every reward model's accuracy and COR against every teacher, per task, from
-  ``analysis/<task>/preferences.json`` (written by the runner's ``analyze_rewards`` stage; analyses
-  made under other reward settings are left out);
+``write_outputs_for(cfg, records, reports=)`` (what the CLI calls after a run): ``write_outputs`` and,
+under the paper's protocol (preset paper), ``measured.md`` / ``.json``. ``write_outputs(cfg, records,
+reports=)``:
+- ``preferences.md``: every reward model's accuracy and COR against every teacher, per task: the
+  analysis reports the run just made (``reports``, by task), else ``analysis/<task>/preferences.json``
+  (the runner's ``analyze_rewards`` stage writes it; analyses made under other reward settings are
+  left out);
 - ``table1.{md,csv,tex}`` + ``table1.meta.json`` and ``curves_<task>.png``, titled with the preset;
 - ``run_meta(cfg)``: the context every output carries (preset, seeds, evaluation episodes, sizes, the
   normalisation references, provenance).
@@ -12,6 +14,7 @@ paper's protocol (preset paper), ``measured.md`` / ``.json``. ``write_outputs(cf
 from __future__ import annotations
 
 import pathlib
+from typing import Mapping
 
 from prefmmt_jax.table1.config import Table1Config, task_spec
 from prefmmt_jax.table1.locations import analysis_dir, results_path, reward_fingerprint
@@ -63,31 +66,35 @@ def run_meta(cfg: Table1Config) -> dict:
             "references": references(cfg), "provenance": provenance()}
 
 
-def preference_reports(cfg: Table1Config) -> list[dict]:
-    """The analyses of this config's tasks made under its current reward settings."""
+def preference_reports(cfg: Table1Config, reports: Mapping[str, dict] | None = None) -> list[dict]:
+    """The analyses of this config's tasks made under its current reward settings: a task's report
+    in ``reports`` (made by this run, in memory) or else the one on disk."""
     from prefmmt_jax.analysis.report import REPORT_FILE, load_report
 
     out = []
     for task in cfg.tasks:
-        path = analysis_dir(cfg, task) / REPORT_FILE
-        if not path.is_file():
+        folder = analysis_dir(cfg, task)
+        if reports and task in reports:
+            report = dict(reports[task])
+        elif (folder / REPORT_FILE).is_file():
+            report = load_report(folder / REPORT_FILE)
+        else:
             continue
-        report = load_report(path)
-        ctx = report.get("context", {})
+        ctx = dict(report.get("context", {}))
         if ctx.get("reward_fingerprint") == reward_fingerprint(cfg, task) and ctx.get("preset") == cfg.preset:
-            report["context"]["figure_path"] = str(path.parent / report.get("figure", ""))
+            report["context"] = dict(ctx, figure_path=str(folder / report.get("figure", "")))
             out.append(report)
     return out
 
 
-def write_outputs(cfg: Table1Config, records, log=print) -> dict:
+def write_outputs(cfg: Table1Config, records, log=print, reports: Mapping[str, dict] | None = None) -> dict:
     from prefmmt_jax.analysis.report import render_report_summary
     from prefmmt_jax.table1 import plots, render
 
     require_one_setting(records)   # a seed under two settings would count twice in a cell
     out_dir = pathlib.Path(cfg.results_dir)
     meta = run_meta(cfg)
-    reports = preference_reports(cfg)
+    reports = preference_reports(cfg, reports)
     written = []
     if reports:
         pref_path = out_dir / "preferences.md"
@@ -107,10 +114,10 @@ def write_outputs(cfg: Table1Config, records, log=print) -> dict:
     return {"tables": paths, "plots": pngs, "preferences": written}
 
 
-def write_outputs_for(cfg: Table1Config, records, log=print) -> dict:
+def write_outputs_for(cfg: Table1Config, records, log=print, reports: Mapping[str, dict] | None = None) -> dict:
     """Tables, plots and the preference-analysis headline (``write_outputs``); under the paper's
     protocol (preset paper) also ``measured.md`` / ``.json`` of every task's current records."""
-    out = write_outputs(cfg, records, log=log)
+    out = write_outputs(cfg, records, log=log, reports=reports)
     if cfg.preset == "paper":
         from prefmmt_jax.table1 import measured
         current = current_records(ResultStore(results_path(cfg)).read(), cfg, log=lambda *_: None)

@@ -127,9 +127,11 @@ def _progress(total, enabled, desc):
 
 
 def run_task(cfg: Table1Config, stages: Stages, spec: Task, todo: Sequence[tuple[str, int]],
-             store: ResultStore, on_record=None, log=print, rewards_only: bool = False) -> list[ResultRecord]:
+             store: ResultStore, on_record=None, log=print, rewards_only: bool = False,
+             reports: dict | None = None) -> list[ResultRecord]:
     """Do the pending runs of one task; add each record to ``store`` as soon as it exists.
-    ``rewards_only``: train the missing reward models of the pending runs and stop (no records)."""
+    ``rewards_only``: train the missing reward models of the pending runs and stop (no records).
+    ``reports``: the task's analysis report, once made, goes in under its name (for the outputs)."""
     from prefmmt_jax.provenance import provenance
 
     fp = cfg.fingerprint(spec.name)
@@ -197,6 +199,8 @@ def run_task(cfg: Table1Config, stages: Stages, spec: Task, todo: Sequence[tuple
             dirs = {s: checkpoint_dir(cfg, spec.name, method, s, data.data_hash) for s in cfg.seeds}
             ready[method] = {s: d for s, d in dirs.items() if stages.checkpoint_ready(d)}
         report = stages.analyze_rewards(cfg, data, queries, ready, log=log) or {}
+        if report and reports is not None:
+            reports[spec.name] = report
         for (method, seed), info in reward_infos.items():     # the records quote the analysis
             held = heldout_of(report, method, seed)
             if held:
@@ -238,8 +242,9 @@ def run_table1(cfg: Table1Config, stages: Stages, *, progress: bool = True,
                rewards_only: bool = False) -> list[ResultRecord]:
     """Run every pending (task, method, seed) of ``cfg``; return all records of the config.
     ``rewards_only``: only train the pending runs' missing reward models (``run_task``).
-    ``write_outputs(cfg, records, log=)``: called on process 0 after a full run (the CLI passes
-    ``outputs.write_outputs_for``); None or False writes nothing."""
+    ``write_outputs(cfg, records, log=, reports=)``: called on process 0 after a full run (the CLI
+    passes ``outputs.write_outputs_for``) with the analysis reports this run made, by task (the
+    outputs read the others from disk); None or False writes nothing."""
     store = ResultStore(results_path(cfg))
     todo = pending_runs(cfg, store)
     total = sum(len(v) for v in todo.values())
@@ -249,6 +254,7 @@ def run_table1(cfg: Table1Config, stages: Stages, *, progress: bool = True,
     else:
         log(f"Table 1 ({cfg.preset}): {total} of {n_all} runs to do, results in {results_path(cfg)}")
     bar = _progress(total, progress and total > 0 and not rewards_only, "table1 runs")
+    reports: dict[str, dict] = {}
     try:
         # progress=False reaches every bar of the stages (data build, reward training, IQL, CPL),
         # whose signatures carry no flag
@@ -257,13 +263,14 @@ def run_table1(cfg: Table1Config, stages: Stages, *, progress: bool = True,
                 if not todo[spec.name]:
                     continue
                 run_task(cfg, stages, spec, todo[spec.name], store,
-                         on_record=(lambda rec: bar.update(1)) if bar else None, log=log, rewards_only=rewards_only)
+                         on_record=(lambda rec: bar.update(1)) if bar else None, log=log, rewards_only=rewards_only,
+                         reports=reports)
     finally:
         if bar:
             bar.close()
     records = selected_records(cfg, store)
     if write_outputs and not rewards_only and process()[0] == 0:
-        write_outputs(cfg, records, log=log)
+        write_outputs(cfg, records, log=log, reports=reports)
     return records
 
 
