@@ -1,14 +1,18 @@
-"""What one Table 1 row's reward-training stage costs, as the runner runs it.
+"""What one Table 1 row's reward-training stage costs, as the runner runs it, and what the fused loop saves.
 
 For each model (paper presets, T 100, obs 11 / act 3 like hopper) this times `fit_many_seeds` with
-the runner's settings: 100 training pairs (one step an epoch), 900 held-out pairs evaluated every
-5 epochs (PT's eval period), best-on-held-out kept. It runs `--epochs` epochs twice (the first call
-compiles) for 5 seeds in one vmapped program and, as the baseline measured in the same run, for one
-seed; it prints the warm seconds per epoch, the vmapped/single ratio per seed, and the projected
-stage time of the protocol (10,000 epochs x 5 seeds).
+the runner's settings: 100 training pairs (one step an epoch), PT's held-out pairs (the last 10 %
+of them) evaluated every 5 epochs, best-on-held-out kept. Three programs, each called twice (the
+first call compiles), `--epochs` epochs a call:
+  * host:  5 seeds vmapped, one device call and one host round trip per evaluation (the baseline);
+  * fused: 5 seeds vmapped, training + evaluations + the keep of the best params in one scan
+           (`fused=True`, what the runner uses);
+  * one:   1 seed, fused (for the vmapped / separate programs ratio).
+It prints the warm seconds per epoch, fused/host, vmapped/separate per seed, and the projected stage
+time of the protocol (10,000 epochs x 5 seeds, fused).
 
-    python experiments/bench_row_cost.py                        # GPU
-    python experiments/bench_row_cost.py --quick                # CPU smoke run (tiny models, T 10)
+    python experiments/bench_row_cost.py --models PrefMMT,PT          # GPU
+    python experiments/bench_row_cost.py --quick                      # CPU smoke run (tiny models, T 10)
 
 The last line printed is one JSON object with every number.
 """
@@ -27,7 +31,7 @@ from prefmmt_jax.training.config import default_hparams, default_train_config
 from bench_reward_training import synthetic_pairs
 
 
-def time_fit(model_cfg, name, train_pairs, held_pairs, seeds, epochs, query_len):
+def time_fit(model_cfg, name, train_pairs, held_pairs, seeds, epochs, query_len, fused):
     train_cfg = default_train_config(name, batch_size=256, n_epochs=epochs, query_len=query_len,
                                      num_query=len(train_pairs["labels"]), eval_every=5)
     hparams = default_hparams(name)
@@ -35,42 +39,49 @@ def time_fit(model_cfg, name, train_pairs, held_pairs, seeds, epochs, query_len)
     for _ in range(2):                                   # the first call includes the compiles
         t0 = time.perf_counter()
         result = fit_many_seeds(model_cfg, train_cfg, hparams, train_pairs, held_pairs, seeds=seeds,
-                                progress=False)
+                                progress=False, fused=fused)
         jax.block_until_ready(result.best_params)
         out.append(time.perf_counter() - t0)
-    return out
+    return out, [int(e) for e in result.best_epoch]
 
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true")
     p.add_argument("--models", default="PrefMMT,PT,PrefIntra,PrefInter,PrefLSTM,MR")
-    p.add_argument("--epochs", type=int, default=100)
+    p.add_argument("--epochs", type=int, default=200)
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--protocol_epochs", type=int, default=10_000)
     args = p.parse_args(argv)
     preset, query_len = ("tiny", 10) if args.quick else ("paper", 100)
-    epochs = 10 if args.quick else args.epochs
+    epochs = 20 if args.quick else args.epochs
     train_pairs = synthetic_pairs(100, query_len, 11, 3, seed=0)
-    held_pairs = synthetic_pairs(900, query_len, 11, 3, seed=1)
+    held_pairs = {k: v[-10:] for k, v in train_pairs.items()}       # PT's: the last 10 % of the training pairs
     device = jax.devices()[0].device_kind
+    seeds = tuple(range(args.seeds))
     rows = []
     for name in [m.strip() for m in args.models.split(",") if m.strip()]:
         model_cfg = get_config(name, preset)
-        many = time_fit(model_cfg, name, train_pairs, held_pairs, tuple(range(args.seeds)), epochs, query_len)
-        one = time_fit(model_cfg, name, train_pairs, held_pairs, (0,), epochs, query_len)
-        per_epoch_many, per_epoch_one = many[1] / epochs, one[1] / epochs
+        host, host_best = time_fit(model_cfg, name, train_pairs, held_pairs, seeds, epochs, query_len, False)
+        fused, fused_best = time_fit(model_cfg, name, train_pairs, held_pairs, seeds, epochs, query_len, True)
+        one, _ = time_fit(model_cfg, name, train_pairs, held_pairs, (0,), epochs, query_len, True)
+        if host_best != fused_best:
+            raise SystemExit(f"{name}: the fused loop kept epochs {fused_best}, the host loop {host_best}")
+        per_host, per_fused, per_one = host[1] / epochs, fused[1] / epochs, one[1] / epochs
         row = {"model": name, "seeds": args.seeds, "epochs_timed": epochs,
-               "s_per_epoch_vmapped": per_epoch_many, "s_per_epoch_one_seed": per_epoch_one,
-               "compile_s_vmapped": many[0] - many[1], "vmapped_over_separate": per_epoch_many / (args.seeds * per_epoch_one),
-               "projected_stage_s": per_epoch_many * args.protocol_epochs}
+               "s_per_epoch_host_loop": per_host, "s_per_epoch_fused": per_fused, "s_per_epoch_one_seed": per_one,
+               "fused_over_host": per_fused / per_host,
+               "vmapped_over_separate": per_fused / (args.seeds * per_one),
+               "compile_s_host": host[0] - host[1], "compile_s_fused": fused[0] - fused[1],
+               "kept_epochs": fused_best, "projected_stage_s": per_fused * args.protocol_epochs}
         rows.append(row)
-        print(f"{name:10s} {args.seeds} seeds: {1e3 * per_epoch_many:8.2f} ms/epoch (1 seed {1e3 * per_epoch_one:7.2f}; "
-              f"vmapped/separate x{row['vmapped_over_separate']:.2f}); compile {row['compile_s_vmapped']:.0f} s; "
+        print(f"{name:10s} {args.seeds} seeds: host loop {1e3 * per_host:8.2f} ms/epoch, fused {1e3 * per_fused:8.2f} "
+              f"(x{row['fused_over_host']:.2f}); 1 seed {1e3 * per_one:7.2f} (vmapped/separate "
+              f"x{row['vmapped_over_separate']:.2f}); compile {row['compile_s_host']:.0f} / {row['compile_s_fused']:.0f} s; "
               f"{args.protocol_epochs} epochs: {row['projected_stage_s'] / 60:.1f} min", flush=True)
     total = sum(r["projected_stage_s"] for r in rows)
     print(f"reward-training stage of one row ({len(rows)} models x {args.seeds} seeds, {args.protocol_epochs} "
-          f"epochs): {total / 60:.1f} min on {device}")
+          f"epochs, fused): {total / 60:.1f} min on {device}")
     summary = {"device": device, "rows": rows, "stage_total_s": total}
     print(json.dumps(summary))
     return summary

@@ -371,6 +371,35 @@ def test_fit_many_seeds_matches_single_runs_and_sweeps_lr():
     assert not np.allclose(np.asarray(first[0]), np.asarray(first[1]), atol=1e-4)
 
 
+def test_fused_fit_keeps_the_same_epoch_and_params_as_the_host_loop():
+    """The device-side loop (training, held-out evaluation, best-params keep in one scan, chunks
+    padded with empty steps) gives the host loop's history, kept epoch, kept loss and params, with
+    an uneven last interval (n_epochs 11, eval every 2) and more evaluations than calls."""
+    cfg = default_train_config("MR", batch_size=4, n_epochs=11, query_len=5, num_query=10, eval_every=2)
+    train, held = random_pairs(10, 5, seed=1), random_pairs(6, 5, seed=4)
+    hp = default_hparams("MR").replace(lr=np.array([1e-3, 3e-3, 1e-2], np.float32))
+    fits = {fused: trainer.fit_many_seeds(MR_CFG, cfg, hp, train, held, seeds=[0, 1, 2], progress=False, fused=fused)
+            for fused in (False, True)}
+    host, dev = fits[False], fits[True]
+    assert [h["epoch"] for h in dev.history[0]] == [2, 4, 6, 8, 10, 11]
+    assert dev.history == host.history or all(
+        np.allclose([h[k] for h in a], [h[k] for h in b], rtol=1e-6)
+        for a, b in zip(dev.history, host.history) for k in a[0])
+    np.testing.assert_array_equal(dev.best_epoch, host.best_epoch)
+    np.testing.assert_allclose(dev.best_loss, host.best_loss, rtol=1e-6)
+    # the runs keep different epochs (here the last, the last, the first)
+    np.testing.assert_array_equal(dev.best_epoch, [11, 11, 2])
+    losses = np.array([[h["eval_loss"] for h in run] for run in dev.history])
+    np.testing.assert_array_equal(dev.best_epoch, np.array([2, 4, 6, 8, 10, 11])[losses.argmin(axis=1)])
+    for a, b in zip(jax.tree_util.tree_leaves(dev.best_params), jax.tree_util.tree_leaves(host.best_params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    # no held-out pairs: the train loss selects, the same way
+    with pytest.warns(trainer.RewardTrainingWarning, match="no held-out pairs"):
+        no_held = {fused: trainer.fit_many_seeds(MR_CFG, cfg, hp, train, None, seeds=[0, 1, 2], progress=False,
+                                                 fused=fused) for fused in (False, True)}
+    np.testing.assert_array_equal(no_held[True].best_epoch, no_held[False].best_epoch)
+
+
 # --------------------------------------------------------------------------- learning
 
 def test_models_learn_a_non_markovian_rule():

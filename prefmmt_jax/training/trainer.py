@@ -14,7 +14,8 @@
   out params kept (lowest held-out loss, PT's rule; train loss when there is no held-out set),
   optional resume checkpoints.
 - `fit_many_seeds(...)`: the same with `init_state`, `train_epochs` and `evaluate` vmapped over seeds
-  (and over stacked hparams).
+  (and over stacked hparams); by default training, every held-out evaluation and the keep of the
+  best params run in one scan on the device (`_train_and_evaluate`), a few calls a fit.
 - Pairs that cannot show what training learns (all ties, or no held-out pairs) give one
   `RewardTrainingWarning` at the start of `fit` / `fit_many_seeds`.
 - Divergence: NaN / inf / non-positive hyper-parameters are refused before training; a loss or a
@@ -299,6 +300,37 @@ _learning_rate_jit = jax.jit(learning_rate)
 _learning_rate_many = jax.jit(jax.vmap(learning_rate))
 
 
+def _train_and_evaluate(state: RewardTrainState, best_params, best_loss, best_epoch, train_pairs: dict,
+                        eval_pairs: dict | None, lengths: jax.Array):
+    """Evaluations in one scan: ``lengths[k]`` epochs, then the held-out evaluation and the keep of the
+    best params, all on the device. A length of 0 pads a chunk to its fixed size: no epoch, nothing
+    kept (its row is dropped by the caller). Returns the carry and one row of metrics per step."""
+    def body(carry, n):
+        st, kept, kept_loss, kept_epoch = carry
+        st, train_m = _train_epochs(st, train_pairs, n)
+        held = _evaluate_params(st.params, st, eval_pairs) if eval_pairs is not None else None
+        selection = held["loss"] if held is not None else train_m["loss"]
+        improved = (selection < kept_loss) & (n > 0)       # strictly lower: of equal losses the earliest stays
+        kept = jax.tree_util.tree_map(lambda new, old: jnp.where(improved, new, old), st.params, kept)
+        finite = _runs_finite(jax.tree_util.tree_map(lambda x: x[None], st.params))[0] & jnp.isfinite(train_m["loss"])
+        row = {"epoch": st.epoch, "step": st.step, "lr": learning_rate(st), "train_loss": train_m["loss"],
+               "train_acc": train_m["accuracy"]}
+        if held is not None:
+            finite = finite & jnp.isfinite(held["loss"])
+            row.update(eval_loss=held["loss"], eval_acc=held["accuracy"], eval_ties=held["n_ties"])
+        row["finite"] = finite
+        return (st, kept, jnp.where(improved, selection, kept_loss), jnp.where(improved, st.epoch, kept_epoch)), row
+
+    return jax.lax.scan(body, (state, best_params, best_loss, best_epoch), lengths)
+
+
+# vmapped over runs; the pairs and the chunk's epoch counts are shared
+_train_and_evaluate_many = jax.jit(jax.vmap(_train_and_evaluate, in_axes=(0, 0, 0, 0, None, None, None)))
+
+# a chunk of evaluations per device call: the progress bar moves about this many times a fit
+CALLS_PER_FIT = 20
+
+
 def init_many(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHparams, obs_dim: int, act_dim: int,
               seeds: Sequence[int]) -> RewardTrainState:
     """A stacked state: one run per seed. `hparams` scalars are shared; arrays of length len(seeds)
@@ -430,12 +462,17 @@ def fit(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHparams, train_p
 
 def fit_many_seeds(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHparams, train_pairs: dict,
                    eval_pairs: dict | None = None, *, seeds: Sequence[int] = (0,),
-                   progress: bool = True, mesh=None) -> FitResult:
+                   progress: bool = True, mesh=None, fused: bool = True) -> FitResult:
     """`fit` for several seeds (and per-seed hparams) in one vmapped program. No checkpoints.
 
     The seed axis is the run axis of `prefmmt_jax.parallel`: it is padded to a multiple of the
     mesh size and sharded over `mesh` (default: every device; one device runs unchanged), the
-    pairs are replicated, and the padding is dropped from the result."""
+    pairs are replicated, and the padding is dropped from the result.
+
+    ``fused=True``: training, the held-out evaluations and the keep of the best params run in one
+    scan on the device, ``CALLS_PER_FIT`` calls a fit (`_train_and_evaluate`); ``False``: one call
+    and one host round trip per evaluation (the same updates and the same kept epoch; the baseline
+    of `experiments/bench_row_cost.py`)."""
     from prefmmt_jax import parallel as par
 
     check_reward_hparams(hparams)
@@ -451,6 +488,8 @@ def fit_many_seeds(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHpara
     train_pairs = par.replicate(train_pairs, mesh)
     eval_pairs = par.replicate(eval_pairs, mesh) if eval_pairs is not None else None
     n_padded = int(state.step.shape[0])
+    if fused:
+        return _fit_fused(model_cfg, train_cfg, state, train_pairs, eval_pairs, seeds, progress, mesh)
     best_params = state.params
     best_loss = np.full(n_padded, np.inf)
     best_epoch = np.zeros(n_padded, np.int64)
@@ -493,3 +532,51 @@ def fit_many_seeds(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHpara
         bar.close()
     state, best_params = par.unpad((state, best_params), n_runs)
     return FitResult(state, best_params, best_epoch[:n_runs], best_loss[:n_runs], history)
+
+
+def _fit_fused(model_cfg, train_cfg: RewardTrainConfig, state: RewardTrainState, train_pairs: dict,
+               eval_pairs: dict | None, seeds: Sequence[int], progress: bool, mesh) -> FitResult:
+    """`fit_many_seeds`'s loop as chunks of `_train_and_evaluate_many` (state already padded and
+    sharded): the host sees each chunk's rows once, for the history, the progress bar and the
+    divergence check."""
+    from prefmmt_jax import parallel as par
+
+    n_runs = len(seeds)
+    n_padded = int(state.step.shape[0])
+    events = _event_epochs(train_cfg, 0)
+    lengths = np.diff(np.asarray([0] + events, np.int32))
+    per_call = max(1, math.ceil(len(events) / CALLS_PER_FIT))
+    chunks = [lengths[i:i + per_call] for i in range(0, len(lengths), per_call)]
+    carry = (state, state.params, par.shard_runs(jnp.full((n_padded,), jnp.inf, jnp.float32), mesh),
+             par.shard_runs(jnp.zeros((n_padded,), jnp.int32), mesh))
+    history: list[list[dict]] = [[] for _ in range(n_runs)]
+    name = model_api.model_name(model_cfg)
+    done = 0
+    bar = _progress(train_cfg.n_epochs, 0, progress, f"{name} x{n_runs} seeds")
+    try:
+        for chunk in chunks:
+            padded = np.zeros(per_call, np.int32)      # one compiled chunk size for every call
+            padded[:len(chunk)] = chunk
+            carry, rows = _train_and_evaluate_many(*carry, train_pairs, eval_pairs, jnp.asarray(padded))
+            rows = jax.device_get(rows)                # [R, per_call] each
+            for k in range(len(chunk)):
+                first, done = done, done + int(chunk[k])
+                finite = np.asarray(rows["finite"][:n_runs, k])
+                if not finite.all():
+                    bad = [int(seeds[r]) for r in np.flatnonzero(~finite)]
+                    raise _diverged(f"{name} reward training of seeds {bad}", first, done,
+                                    "non-finite loss or parameters")
+                for r in range(n_runs):
+                    row = {"epoch": int(rows["epoch"][r, k]), "step": int(rows["step"][r, k]),
+                           "lr": float(rows["lr"][r, k]), "train_loss": float(rows["train_loss"][r, k]),
+                           "train_acc": float(rows["train_acc"][r, k])}
+                    if eval_pairs is not None:
+                        row.update(eval_loss=float(rows["eval_loss"][r, k]), eval_acc=float(rows["eval_acc"][r, k]),
+                                   eval_ties=int(rows["eval_ties"][r, k]))
+                    history[r].append(row)
+            bar.update(int(chunk.sum()))
+    finally:
+        bar.close()
+    state, best_params, best_loss, best_epoch = par.unpad(carry, n_runs)
+    return FitResult(state, best_params, np.asarray(best_epoch, np.int64), np.asarray(best_loss, np.float64),
+                     history)
