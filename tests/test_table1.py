@@ -282,6 +282,16 @@ def test_output_context_names_the_references_of_each_task(tmp_path):
     lines = render.reference_lines({"references": refs})
     assert lines[0].startswith("hopper-medium-replay: 100 × (return − 10.00) / (210.00 − 10.00)")
     assert "not found" in lines[1] or "no measured references" in lines[1]
+    # the records' own references win over the cache: the tables name what the scores were made with
+    from prefmmt_jax.table1.records import ResultRecord
+    rec = ResultRecord(task="hopper-medium-replay", method="IQL", seed=0, preset=cfg.preset, source="generated",
+                       score=50.0, history=((10, 50.0),),
+                       extra={"references": {"source": "ours", "random": 5.0, "expert": 405.0}})
+    refs = outputs.run_meta(cfg, [rec])["references"]
+    assert (refs["hopper-medium-replay"]["random"], refs["hopper-medium-replay"]["expert"]) == (5.0, 405.0)
+    assert refs["walker2d-medium-expert"]["random"] is None           # no record of it: the cache's (none)
+    assert render.reference_lines({"references": refs})[0].startswith(
+        "hopper-medium-replay: 100 × (return − 5.00) / (405.00 − 5.00)")
 
 
 def test_iql_speed_knobs_reach_iql_and_only_their_records_rerun(tmp_path, monkeypatch):

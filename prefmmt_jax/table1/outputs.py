@@ -8,7 +8,7 @@ reports=)``:
   (the runner's ``analyze_rewards`` stage writes it; analyses made under other reward settings are
   left out);
 - ``table1.{md,csv,tex}`` + ``table1.meta.json`` and ``curves_<task>.png``, titled with the preset;
-- ``run_meta(cfg)``: the context every output carries (preset, seeds, evaluation episodes, sizes, the
+- ``run_meta(cfg, records)``: the context every output carries (preset, seeds, evaluation episodes, sizes, the
   normalisation references, provenance).
 """
 from __future__ import annotations
@@ -21,8 +21,9 @@ from prefmmt_jax.table1.locations import analysis_dir, results_path, reward_fing
 from prefmmt_jax.table1.records import ResultStore, atomic_write_text, current_records, require_one_setting
 
 
-def references(cfg: Table1Config) -> dict:
-    """task -> how its score is made: success rate, or the (random, expert) returns and their source."""
+def references(cfg: Table1Config, records=()) -> dict:
+    """task -> how its score is made: success rate, or the (random, expert) returns and their source:
+    those the task's records were normalised with (``extra.references``), else the data cache's."""
     from prefmmt_jax.envs import reference_scores
     from prefmmt_jax.errors import PrefMMTInputError
     from prefmmt_jax.paths import data_cache_dir, preset_root
@@ -35,6 +36,10 @@ def references(cfg: Table1Config) -> dict:
             continue
         if spec.domain == "antmaze":
             out[task] = {"metric": "success", "note": "AntMaze: 100 × success rate (references 0 / 1)"}
+            continue
+        recorded = [r.extra["references"] for r in records if r.task == task and "references" in r.extra]
+        if recorded:
+            out[task] = {"metric": "normalised", **recorded[-1], "path": None, "note": "as recorded with the runs"}
             continue
         source, path, note = "d4rl", None, None
         if cfg.source_for(task) == "generated":
@@ -55,7 +60,7 @@ def references(cfg: Table1Config) -> dict:
     return out
 
 
-def run_meta(cfg: Table1Config) -> dict:
+def run_meta(cfg: Table1Config, records=()) -> dict:
     from prefmmt_jax.provenance import provenance
     return {"preset": cfg.preset, "seeds": list(cfg.seeds), "tasks": list(cfg.tasks), "methods": list(cfg.methods),
             "eval_episodes": {t: cfg.eval_schedule(t).episodes for t in cfg.tasks},
@@ -63,7 +68,7 @@ def run_meta(cfg: Table1Config) -> dict:
             "iql_updates": cfg.iql_updates, "reward_epochs": cfg.reward_epochs, "model_preset": cfg.model_preset,
             "num_query": cfg.num_query, "data_preset": cfg.data_preset,
             "sources": {t: cfg.source_for(t) for t in cfg.tasks},
-            "references": references(cfg), "provenance": provenance()}
+            "references": references(cfg, records), "provenance": provenance()}
 
 
 def preference_reports(cfg: Table1Config, reports: Mapping[str, dict] | None = None) -> list[dict]:
@@ -93,7 +98,7 @@ def write_outputs(cfg: Table1Config, records, log=print, reports: Mapping[str, d
 
     require_one_setting(records)   # a seed under two settings would count twice in a cell
     out_dir = pathlib.Path(cfg.results_dir)
-    meta = run_meta(cfg)
+    meta = run_meta(cfg, records)
     reports = preference_reports(cfg, reports)
     written = []
     if reports:

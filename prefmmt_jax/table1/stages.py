@@ -370,9 +370,15 @@ class RunEvaluator:
 
 
 def _run_context(cfg: Table1Config, data: TaskData) -> dict:
-    """What every record carries besides its fingerprint and provenance: the seeds of the sweep and
-    the evaluation episodes."""
-    return {"sweep_seeds": list(cfg.seeds), "eval_episodes": cfg.eval_schedule(data.spec.name).episodes}
+    """What every record carries besides its fingerprint and provenance: the seeds of the sweep, the
+    evaluation episodes and, for normalised scores, the (random, expert) returns they were normalised
+    with, so that the tables can name them from the records alone."""
+    out = {"sweep_seeds": list(cfg.seeds), "eval_episodes": cfg.eval_schedule(data.spec.name).episodes}
+    if data.spec.domain == "gym":
+        from prefmmt_jax.envs import reference_scores
+        lo, hi = reference_scores.reference_returns(data.spec.name, data.reference_source, data.reference_path)
+        out["references"] = {"source": data.reference_source, "random": float(lo), "expert": float(hi)}
+    return out
 
 
 def _run_keys(seeds, tag):
