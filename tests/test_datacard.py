@@ -70,6 +70,9 @@ def test_antmaze_and_metaworld_statistics():
                                      "infos/success": success, "infos/noise": noise}, "metaworld")
     assert s["success_episode_fraction"] == pytest.approx(2 / 3)
     assert s["success_by_noise"] == {"0.1": 1.0, "0.5": 0.0, "-1": 1.0}
+    # episode returns 2, 0, 1: the successful episodes (1st, 3rd) against the failed one
+    assert (s["return_raw_success_mean"], s["return_raw_failure_mean"], s["return_raw_failure_max"]) == (1.5, 0.0, 0.0)
+    assert s["return_raw_by_noise"] == {"0.1": 2.0, "0.5": 0.0, "-1": 1.0}
 
 
 def _reference_like(n_episodes, mean, std, peak):

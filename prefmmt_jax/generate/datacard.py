@@ -27,7 +27,7 @@ from prefmmt_jax.data.atomic import atomic_write_bytes
 from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.generate import d4rl_reference
 
-CARD_VERSION = 1
+CARD_VERSION = 2
 GATED_PRESETS = ("paper",)      # the Table 1 protocol's data: a failing card stops the build
 CHECKED_STATUS = ("confirmed", "derived")
 
@@ -96,10 +96,18 @@ def dataset_statistics(raw: Dict, domain: str, family: Optional[str] = None) -> 
         success = np.asarray(raw.get("infos/success", np.zeros_like(rewards)), np.float64)
         ep_success = np.maximum.reduceat(success, bounds[:, 0]) if len(bounds) else np.zeros(0)
         stats.update(success_episode_fraction=float(ep_success.mean()) if ep_success.size else None)
+        # the task reward is what IQL's oracle column maximises: whether it ranks the successful
+        # episodes above the others says whether that column can learn success from it at all
+        won, lost = sums[ep_success > 0], sums[ep_success <= 0]
+        stats.update(return_raw_mean=float(sums.mean()) if sums.size else None,
+                     return_raw_success_mean=float(won.mean()) if won.size else None,
+                     return_raw_failure_mean=float(lost.mean()) if lost.size else None,
+                     return_raw_failure_max=float(lost.max()) if lost.size else None)
         noise = raw.get("infos/noise")
         if noise is not None and len(bounds):
             level = np.asarray(noise, np.float64)[bounds[:, 0]]
             stats["success_by_noise"] = {f"{v:g}": float(ep_success[level == v].mean()) for v in np.unique(level)}
+            stats["return_raw_by_noise"] = {f"{v:g}": float(sums[level == v].mean()) for v in np.unique(level)}
         stats["normalised_returns"] = 100.0 * ep_success
     else:
         raise PrefMMTInputError(f"unknown domain {domain!r}", field="domain",
@@ -205,7 +213,8 @@ def render_markdown(card: Dict) -> str:
         else:
             ok = {True: "yes", False: "**no**", None: "not checked"}[c["ok"]]
             lines.append(f"| {name} | {value} | {c['reference']:.6g} | {c['tolerance']} | {c['reference_status']} | {ok} |")
-    lines += ["", "Returns are D4RL-normalised episode returns (episodes split at terminals or timeouts). "
+    lines += ["", "Returns are D4RL-normalised episode returns (episodes split at terminals or timeouts; "
+              "`return_raw_*`: the task reward's sums, unnormalised). "
               "Reference figures and their sources: `prefmmt_jax/generate/d4rl_reference.json`; "
               "tolerances: DATASETS.md.", ""]
     return "\n".join(lines)
