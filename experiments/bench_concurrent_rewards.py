@@ -32,19 +32,17 @@ HERE = pathlib.Path(__file__).resolve().parent
 def child(args) -> None:
     import jax
 
-    from bench_reward_training import synthetic_pairs
+    from bench_row_cost import runner_pairs, runner_train_config
     from prefmmt_jax.models import get_config
     from prefmmt_jax.training import fit_many_seeds
-    from prefmmt_jax.training.config import default_hparams, default_train_config
+    from prefmmt_jax.training.config import default_hparams
 
     preset, query_len = ("tiny", 10) if args.quick else ("paper", 100)
-    train = synthetic_pairs(100, query_len, 11, 3, seed=0)
-    held = {k: v[-10:] for k, v in train.items()}
+    train, held = runner_pairs(query_len)
     model_cfg = get_config(args.child, preset)
 
     def fit(epochs):
-        cfg = default_train_config(args.child, batch_size=256, n_epochs=epochs, query_len=query_len,
-                                   num_query=100, eval_every=5)
+        cfg = runner_train_config(args.child, epochs, query_len, len(train["labels"]))
         out = fit_many_seeds(model_cfg, cfg, default_hparams(args.child), train, held,
                              seeds=tuple(range(args.seeds)), progress=False)
         jax.block_until_ready(out.best_params)

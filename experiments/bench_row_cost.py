@@ -31,9 +31,20 @@ from prefmmt_jax.training.config import default_hparams, default_train_config
 from bench_reward_training import synthetic_pairs
 
 
+def runner_pairs(query_len: int) -> tuple[dict, dict]:
+    """100 training pairs (obs 11 / act 3, like hopper) and PT's held-out pairs: the last 10 % of them."""
+    train_pairs = synthetic_pairs(100, query_len, 11, 3, seed=0)
+    return train_pairs, {k: v[-10:] for k, v in train_pairs.items()}
+
+
+def runner_train_config(name: str, epochs: int, query_len: int, num_query: int):
+    """The Table 1 runner's reward-training settings at ``epochs`` epochs (evaluation every 5)."""
+    return default_train_config(name, batch_size=256, n_epochs=epochs, query_len=query_len,
+                                num_query=num_query, eval_every=5)
+
+
 def time_fit(model_cfg, name, train_pairs, held_pairs, seeds, epochs, query_len, fused):
-    train_cfg = default_train_config(name, batch_size=256, n_epochs=epochs, query_len=query_len,
-                                     num_query=len(train_pairs["labels"]), eval_every=5)
+    train_cfg = runner_train_config(name, epochs, query_len, len(train_pairs["labels"]))
     hparams = default_hparams(name)
     out = []
     for _ in range(2):                                   # the first call includes the compiles
@@ -55,8 +66,7 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     preset, query_len = ("tiny", 10) if args.quick else ("paper", 100)
     epochs = 20 if args.quick else args.epochs
-    train_pairs = synthetic_pairs(100, query_len, 11, 3, seed=0)
-    held_pairs = {k: v[-10:] for k, v in train_pairs.items()}       # PT's: the last 10 % of the training pairs
+    train_pairs, held_pairs = runner_pairs(query_len)
     device = jax.devices()[0].device_kind
     seeds = tuple(range(args.seeds))
     rows = []

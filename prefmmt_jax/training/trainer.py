@@ -273,8 +273,29 @@ def _runs_finite(params) -> jax.Array:
     return jnp.stack([jnp.isfinite(x).reshape(x.shape[0], -1).all(axis=1) for x in leaves]).all(axis=0)
 
 
-_params_finite = jax.jit(lambda params: _runs_finite(jax.tree_util.tree_map(lambda x: x[None], params))[0])
+def _all_finite(params) -> jax.Array:
+    """bool: every parameter of one run is finite."""
+    return _runs_finite(jax.tree_util.tree_map(lambda x: x[None], params))[0]
+
+
+_params_finite = jax.jit(_all_finite)
 _runs_finite_jit = jax.jit(_runs_finite)
+
+
+def _check_runs_finite(name: str, seeds: Sequence[int], finite: np.ndarray, first: int, last: int) -> None:
+    """Raise the divergence error naming the seeds whose run stopped being finite (``finite`` [R])."""
+    if not finite.all():
+        bad = [int(seeds[r]) for r in np.flatnonzero(~finite)]
+        raise _diverged(f"{name} reward training of seeds {bad}", first, last, "non-finite loss or parameters")
+
+
+def _history_row(epoch, step, lr, train_loss, train_acc, held=None) -> dict:
+    """One evaluation of one run, as `FitResult.history` holds it; ``held``: (loss, accuracy, ties)."""
+    row = {"epoch": int(epoch), "step": int(step), "lr": float(lr), "train_loss": float(train_loss),
+           "train_acc": float(train_acc)}
+    if held is not None:
+        row.update(eval_loss=float(held[0]), eval_acc=float(held[1]), eval_ties=int(held[2]))
+    return row
 
 
 def _diverged(what: str, first: int, last: int, detail: str) -> DivergenceError:
@@ -312,7 +333,7 @@ def _train_and_evaluate(state: RewardTrainState, best_params, best_loss, best_ep
         selection = held["loss"] if held is not None else train_m["loss"]
         improved = (selection < kept_loss) & (n > 0)       # strictly lower: of equal losses the earliest stays
         kept = jax.tree_util.tree_map(lambda new, old: jnp.where(improved, new, old), st.params, kept)
-        finite = _runs_finite(jax.tree_util.tree_map(lambda x: x[None], st.params))[0] & jnp.isfinite(train_m["loss"])
+        finite = _all_finite(st.params) & jnp.isfinite(train_m["loss"])
         row = {"epoch": st.epoch, "step": st.step, "lr": learning_rate(st), "train_loss": train_m["loss"],
                "train_acc": train_m["accuracy"]}
         if held is not None:
@@ -506,10 +527,7 @@ def fit_many_seeds(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHpara
             finite = np.asarray(jax.device_get(_runs_finite_jit(state.params)))[:n_runs]
             for part in [train_metrics] + ([held] if held is not None else []):
                 finite = finite & np.isfinite(np.asarray(part["loss"]))[:n_runs]
-            if not finite.all():
-                bad = [int(seeds[r]) for r in np.flatnonzero(~finite)]
-                raise _diverged(f"{model_api.model_name(model_cfg)} reward training of seeds {bad}", first, event,
-                                "non-finite loss or parameters")
+            _check_runs_finite(model_api.model_name(model_cfg), seeds, finite, first, event)
             selection = np.asarray(held["loss"] if held is not None else train_metrics["loss"])
             improved = selection < best_loss
             best_loss = np.where(improved, selection, best_loss)
@@ -521,13 +539,9 @@ def fit_many_seeds(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHpara
             lr = np.asarray(jax.device_get(_learning_rate_many(state)))
             steps = np.asarray(jax.device_get(state.step))
             for r in range(n_runs):
-                row = {"epoch": event, "step": int(steps[r]), "lr": float(lr[r]),
-                       "train_loss": float(train_metrics["loss"][r]),
-                       "train_acc": float(train_metrics["accuracy"][r])}
-                if held is not None:
-                    row.update(eval_loss=float(held["loss"][r]), eval_acc=float(held["accuracy"][r]),
-                               eval_ties=int(held["n_ties"][r]))
-                history[r].append(row)
+                history[r].append(_history_row(
+                    event, steps[r], lr[r], train_metrics["loss"][r], train_metrics["accuracy"][r],
+                    None if held is None else (held["loss"][r], held["accuracy"][r], held["n_ties"][r])))
     finally:
         bar.close()
     state, best_params = par.unpad((state, best_params), n_runs)
@@ -561,19 +575,12 @@ def _fit_fused(model_cfg, train_cfg: RewardTrainConfig, state: RewardTrainState,
             rows = jax.device_get(rows)                # [R, per_call] each
             for k in range(len(chunk)):
                 first, done = done, done + int(chunk[k])
-                finite = np.asarray(rows["finite"][:n_runs, k])
-                if not finite.all():
-                    bad = [int(seeds[r]) for r in np.flatnonzero(~finite)]
-                    raise _diverged(f"{name} reward training of seeds {bad}", first, done,
-                                    "non-finite loss or parameters")
+                _check_runs_finite(name, seeds, np.asarray(rows["finite"][:n_runs, k]), first, done)
                 for r in range(n_runs):
-                    row = {"epoch": int(rows["epoch"][r, k]), "step": int(rows["step"][r, k]),
-                           "lr": float(rows["lr"][r, k]), "train_loss": float(rows["train_loss"][r, k]),
-                           "train_acc": float(rows["train_acc"][r, k])}
-                    if eval_pairs is not None:
-                        row.update(eval_loss=float(rows["eval_loss"][r, k]), eval_acc=float(rows["eval_acc"][r, k]),
-                                   eval_ties=int(rows["eval_ties"][r, k]))
-                    history[r].append(row)
+                    held = None if eval_pairs is None else tuple(rows[f][r, k] for f in ("eval_loss", "eval_acc",
+                                                                                         "eval_ties"))
+                    history[r].append(_history_row(rows["epoch"][r, k], rows["step"][r, k], rows["lr"][r, k],
+                                                   rows["train_loss"][r, k], rows["train_acc"][r, k], held))
             bar.update(int(chunk.sum()))
     finally:
         bar.close()
