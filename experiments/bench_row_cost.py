@@ -53,7 +53,28 @@ def time_fit(model_cfg, name, train_pairs, held_pairs, seeds, epochs, query_len,
                                 progress=False, fused=fused)
         jax.block_until_ready(result.best_params)
         out.append(time.perf_counter() - t0)
-    return out, [int(e) for e in result.best_epoch]
+    return out, result
+
+
+def compare_keeps(host, fused) -> dict:
+    """How far the fused loop's held-out losses and kept epochs are from the host loop's.
+
+    On a GPU the two are different programs compiled without deterministic ops, so their losses
+    drift apart in the last digits over the epochs; where a held-out loss curve is nearly flat that
+    can move the kept epoch by an evaluation or two. The CPU test
+    (`test_fused_fit_keeps_the_same_epoch_and_params_as_the_host_loop`) holds them equal exactly."""
+    deltas, differ = [], []
+    for seed, (h_rows, f_rows) in enumerate(zip(host.history, fused.history)):
+        h_loss = {r["epoch"]: r["eval_loss"] for r in h_rows if "eval_loss" in r}
+        f_loss = {r["epoch"]: r["eval_loss"] for r in f_rows if "eval_loss" in r}
+        deltas += [abs(h_loss[e] - f_loss[e]) for e in h_loss if e in f_loss]
+        h_best, f_best = int(host.best_epoch[seed]), int(fused.best_epoch[seed])
+        if h_best != f_best:
+            differ.append({"seed": seed, "host_epoch": h_best, "fused_epoch": f_best,
+                           "host_loss_at": [h_loss.get(h_best), h_loss.get(f_best)]})
+    return {"kept_epochs_host": [int(e) for e in host.best_epoch],
+            "kept_epochs_fused": [int(e) for e in fused.best_epoch],
+            "max_abs_held_out_loss_diff": max(deltas, default=0.0), "kept_epochs_differ": differ}
 
 
 def main(argv=None) -> dict:
@@ -72,23 +93,27 @@ def main(argv=None) -> dict:
     rows = []
     for name in [m.strip() for m in args.models.split(",") if m.strip()]:
         model_cfg = get_config(name, preset)
-        host, host_best = time_fit(model_cfg, name, train_pairs, held_pairs, seeds, epochs, query_len, False)
-        fused, fused_best = time_fit(model_cfg, name, train_pairs, held_pairs, seeds, epochs, query_len, True)
+        host, host_result = time_fit(model_cfg, name, train_pairs, held_pairs, seeds, epochs, query_len, False)
+        fused, fused_result = time_fit(model_cfg, name, train_pairs, held_pairs, seeds, epochs, query_len, True)
         one, _ = time_fit(model_cfg, name, train_pairs, held_pairs, (0,), epochs, query_len, True)
-        if host_best != fused_best:
-            raise SystemExit(f"{name}: the fused loop kept epochs {fused_best}, the host loop {host_best}")
+        keeps = compare_keeps(host_result, fused_result)
         per_host, per_fused, per_one = host[1] / epochs, fused[1] / epochs, one[1] / epochs
         row = {"model": name, "seeds": args.seeds, "epochs_timed": epochs,
                "s_per_epoch_host_loop": per_host, "s_per_epoch_fused": per_fused, "s_per_epoch_one_seed": per_one,
                "fused_over_host": per_fused / per_host,
                "vmapped_over_separate": per_fused / (args.seeds * per_one),
                "compile_s_host": host[0] - host[1], "compile_s_fused": fused[0] - fused[1],
-               "kept_epochs": fused_best, "projected_stage_s": per_fused * args.protocol_epochs}
+               "projected_stage_s": per_fused * args.protocol_epochs, **keeps}
         rows.append(row)
         print(f"{name:10s} {args.seeds} seeds: host loop {1e3 * per_host:8.2f} ms/epoch, fused {1e3 * per_fused:8.2f} "
               f"(x{row['fused_over_host']:.2f}); 1 seed {1e3 * per_one:7.2f} (vmapped/separate "
               f"x{row['vmapped_over_separate']:.2f}); compile {row['compile_s_host']:.0f} / {row['compile_s_fused']:.0f} s; "
               f"{args.protocol_epochs} epochs: {row['projected_stage_s'] / 60:.1f} min", flush=True)
+        print(f"{'':10s} kept epochs host {keeps['kept_epochs_host']}, fused {keeps['kept_epochs_fused']}; "
+              f"max |held-out loss host - fused| {keeps['max_abs_held_out_loss_diff']:.2e}"
+              + "".join(f"; seed {d['seed']}: host losses at its epoch {d['host_epoch']} / the fused one's "
+                        f"{d['fused_epoch']}: {d['host_loss_at'][0]:.6f} / {d['host_loss_at'][1]:.6f}"
+                        for d in keeps["kept_epochs_differ"]), flush=True)
     total = sum(r["projected_stage_s"] for r in rows)
     print(f"reward-training stage of one row ({len(rows)} models x {args.seeds} seeds, {args.protocol_epochs} "
           f"epochs, fused): {total / 60:.1f} min on {device}")
