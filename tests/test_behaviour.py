@@ -199,7 +199,16 @@ def test_committed_bundles_are_their_presets_sac_runs():
             level = medium_level_return(task, loco)
             assert bundle.meta.get("medium_level_return") == level
             medium = choose_medium(records, loco.medium_fraction, expert, loco.medium_rule, level)
-            assert bundle.medium_index == medium.index
+            refined = bundle.meta.get("medium_refinement")
+            if refined is None:
+                assert bundle.medium_index == medium.index
+            else:                                # picked again among candidates on longer evaluations
+                assert refined["first_pick"] == medium.index
+                means = {int(i): m for i, m in refined["sampled_means"].items()}
+                near = sorted((r for r in records if r.index < expert.index),
+                              key=lambda r: (abs(r.sampled_return - level), r.index))[:len(means)]
+                assert sorted(means) == sorted(r.index for r in near) == refined["candidates"]
+                assert bundle.medium_index == min(means, key=lambda i: (abs(means[i] - level), i))
             assert set(bundle.actors) == set(range(bundle.medium_index + 1)) | {bundle.expert_index}
             if loco.dense_checkpoints_until:         # a checkpoint every chunk up to the medium one
                 steps = [c["transitions"] for c in bundle.meta["checkpoints"][:bundle.medium_index + 1]]
@@ -232,3 +241,56 @@ def test_a_bundle_of_another_medium_rule_is_refused(tmp_path):
         behaviour.rebuild_task("hopper", strict, "test-rebuild", str(tmp_path / "root"), None, 0,
                                bundle_folder=tmp_path)
     assert err.value.field == "medium_rule"
+
+
+def test_medium_refinement_of_a_sac_run_is_written_and_exported(tmp_path):
+    """`refine_medium_pick` on a SAC run folder: each candidate's long evaluation is the mean of
+    sampled-action episodes of its own actor, the run's checkpoints.json then names the refined
+    medium checkpoint, and the exported bundle carries it and the refinement."""
+    import dataclasses
+    import flax
+    from prefmmt_jax.rl import sac
+    from prefmmt_jax.rl.networks import DoubleCritic
+    loco = dataclasses.replace(PRESET.locomotion, medium_rule="d4rl_level")
+    env = ENV_FACTORY("hopper", loco.episode_length) if ENV_FACTORY else locomotion._env("hopper", loco)
+    hidden = loco.sac.hidden_dims
+    actor, critic = TanhGaussianPolicy(hidden_dims=hidden, action_dim=ACT_DIM), DoubleCritic(hidden_dims=hidden)
+    root = tmp_path / "run"
+    ckdir = locomotion.sac_dir(str(root), "hopper")
+    os.makedirs(ckdir)
+    checkpoints = []
+    for i in range(4):
+        key = jax.random.PRNGKey(i)
+        arrays = {"actor_params": jax.tree_util.tree_map(lambda x: x * (1 + i), actor.init_params(key, OBS_DIM)),
+                  "critic_params": critic.init_params(key, OBS_DIM, ACT_DIM),
+                  "target_critic_params": critic.init_params(key, OBS_DIM, ACT_DIM),
+                  "log_alpha": np.zeros((), np.float32)}
+        path = os.path.join(ckdir, f"agent_{i}.msgpack")
+        with open(path, "wb") as handle:
+            handle.write(flax.serialization.to_bytes(jax.device_get(arrays)))
+        checkpoints.append({"index": i, "env_steps": 100 * (i + 1), "transitions": 400 * (i + 1), "updates": i,
+                            "eval_return": float(i), "eval_returns": [float(i)], "train_seconds": 1.0,
+                            "sampled_return": [5.0, 6.0, 4.0, 9.0][i], "path": os.path.relpath(path, root)})
+    summary = {"task": "hopper", "checkpoints": checkpoints, "medium_index": 1, "expert_index": 3,
+               "expert_rule": "best", "medium_rule": "d4rl_level", "medium_level_return": 6.0,
+               "sac_config": dataclasses.replace(loco.sac, episode_length=loco.episode_length).to_dict()}
+    with open(os.path.join(ckdir, "checkpoints.json"), "w") as handle:
+        json.dump(summary, handle)
+
+    refined = behaviour.refine_medium_pick("hopper", str(root), env, loco, 0, candidates=2, episodes=4)
+    assert refined["candidates"] == [0, 1] and refined["episodes"] == 4 and refined["first_pick"] == 1
+    cfg = dataclasses.replace(loco.sac, episode_length=loco.episode_length)
+    evaluate = sac.make_evaluator(env, cfg, 4, jax.random.fold_in(locomotion.task_keys("hopper", 0)[0], 11),
+                                  mode=sac.MODE_SAMPLE)
+    for i in (0, 1):
+        own = sac.load_actor_params(os.path.join(root, checkpoints[i]["path"]), OBS_DIM, ACT_DIM, hidden)
+        assert refined["sampled_means"][str(i)] == pytest.approx(float(np.mean(evaluate(own))), rel=1e-6)
+    means = refined["sampled_means"]
+    assert means["0"] != means["1"]                 # the candidates' own actors, not one of them twice
+    assert refined["medium_index"] == min((0, 1), key=lambda i: (abs(means[str(i)] - 6.0), i))
+    with open(os.path.join(ckdir, "checkpoints.json")) as handle:
+        assert json.load(handle)["medium_index"] == refined["medium_index"]
+    behaviour.export_bundle("hopper", str(root), tmp_path / "bundles", OBS_DIM, ACT_DIM)
+    bundle = behaviour.load_bundle("hopper", tmp_path / "bundles")
+    assert bundle.medium_index == refined["medium_index"] and bundle.meta["medium_refinement"] == refined
+    assert set(bundle.actors) == set(range(refined["medium_index"] + 1)) | {3}

@@ -426,6 +426,31 @@ def test_expert_and_medium_checkpoint_rules():
         locomotion.choose_expert(recs, "median")
 
 
+def test_medium_refinement_picks_by_the_longer_evaluation():
+    """The d4rl_level pick made again: the candidates are the checkpoints before the expert nearest
+    the level by their short sampled evaluation, and the medium one is the candidate whose long
+    evaluation is nearest the level (here not the short evaluation's pick: a lucky 10-episode mean)."""
+    import dataclasses
+    recs = [dataclasses.replace(r, sampled_return=s)
+            for r, s in zip(_records([500, 1500, 2000, 2400, 2600, 3500]), [400, 2300, 1700, 2480, 2100, 3400])]
+    expert = recs[5]
+    long_means = {0: 300.0, 1: 1900.0, 2: 1600.0, 3: 1800.0, 4: 2450.0}
+    asked = []
+
+    def sampled_means(record):
+        asked.append(record.index)
+        return long_means[record.index]
+
+    refined = locomotion.refine_medium(recs, expert, 2500.0, sampled_means, candidates=3)
+    assert refined["first_pick"] == locomotion.choose_medium(recs, 0.0, expert, "d4rl_level", 2500.0).index == 3
+    assert sorted(asked) == refined["candidates"] == [1, 3, 4]      # 2480, 2300, 2100: nearest 2500
+    assert refined["medium_index"] == 4                            # 2450 over many episodes
+    assert refined["sampled_means"] == {"1": 1900.0, "3": 1800.0, "4": 2450.0}
+    assert locomotion.refine_medium(recs, recs[4], 2500.0, sampled_means, candidates=9)["candidates"] == [0, 1, 2, 3]
+    with pytest.raises(PrefMMTInputError, match="at least one candidate"):
+        locomotion.refine_medium(recs, expert, 2500.0, sampled_means, candidates=0)
+
+
 def test_expert_rule_enters_the_recipe_only_when_not_final():
     """Caches built before the rule existed (all "final") keep their hashes; the full preset's
     "best" is part of its recipe; an unknown rule is refused when the preset is made."""

@@ -94,7 +94,42 @@ def export_bundle(task: str, root: str, out_folder, obs_dim: int, act_dim: int) 
                             for c in summary["checkpoints"]]}
     if summary.get("medium_rule", "fraction") != "fraction":
         meta.update(medium_rule=summary["medium_rule"], medium_level_return=summary["medium_level_return"])
+    if "medium_refinement" in summary:
+        meta["medium_refinement"] = summary["medium_refinement"]
     return write_bundle(task, actors, meta, out_folder)
+
+
+def refine_medium_pick(task: str, root: str, env, preset: LocomotionPreset, seed: int, candidates: int,
+                       episodes: int) -> Dict:
+    """``locomotion.refine_medium`` on the SAC run under ``root``: each candidate's mean return over
+    ``episodes`` sampled-action episodes (one lane each, a fixed key), written into the run's
+    ``checkpoints.json`` (``medium_index``, ``medium_refinement``) for ``export_bundle``."""
+    summary_path = os.path.join(locomotion.sac_dir(root, task), "checkpoints.json")
+    with open(summary_path, "r", encoding="utf-8") as handle:
+        summary = json.load(handle)
+    if summary.get("medium_rule") != "d4rl_level":
+        raise PrefMMTInputError("only the d4rl_level medium pick is refined", file=summary_path,
+                                field="medium_rule", expected="d4rl_level")
+    records = [sac.CheckpointRecord(**{k: c.get(k) for k in ("index", "env_steps", "transitions", "updates",
+                                                             "eval_return", "eval_returns", "path",
+                                                             "train_seconds", "sampled_return")})
+               for c in summary["checkpoints"]]
+    hidden = tuple(summary["sac_config"]["hidden_dims"])
+    cfg = dataclasses.replace(preset.sac, episode_length=preset.episode_length)
+    key = jax.random.fold_in(locomotion.task_keys(task, seed)[0], 11)
+    evaluate = sac.make_evaluator(env, cfg, episodes, key, mode=sac.MODE_SAMPLE)
+
+    def sampled_mean(record) -> float:
+        actor = sac.load_actor_params(os.path.join(root, record.path), env.observation_size, env.action_size,
+                                      hidden)
+        return float(np.mean(evaluate(actor)))
+
+    refined = locomotion.refine_medium(records, records[summary["expert_index"]], summary["medium_level_return"],
+                                       sampled_mean, candidates)
+    refined["episodes"] = int(episodes)
+    summary.update(medium_index=refined["medium_index"], medium_refinement=refined)
+    atomic_write_bytes(summary_path, json.dumps(summary, indent=1).encode())
+    return refined
 
 
 def write_bundle(task: str, actors: Dict[int, Dict], meta: Dict, out_folder) -> tuple[str, str]:
@@ -407,6 +442,11 @@ def build_parser():
     t.add_argument("--out", default=None, type=cli.dir_or_creatable,
                    help="where the bundle goes; None: behaviour_policies/<preset>/")
     t.add_argument("--mjx_impl", default="jax", choices=locomotion.MJX_IMPLS)
+    t.add_argument("--medium_candidates", type=cli.nonnegative_int, default=5,
+                   help="d4rl_level rule: evaluate this many checkpoints nearest D4RL's medium level "
+                        "again and pick among them (0: keep the pick of the short evaluations)")
+    t.add_argument("--medium_episodes", type=cli.positive_int, default=100,
+                   help="sampled-action episodes of each candidate's second evaluation")
     t.add_argument("--max_seconds", type=cli.positive_float, default=None,
                    help="end SAC at the first checkpoint after this much training time (the bundle "
                         "records how far it ran; rerun without it to resume to the preset's length)")
@@ -424,6 +464,10 @@ def run(args) -> int:
     resume = os.path.join(locomotion.sac_dir(args.root, args.task), f"resume_{h[:16]}.npz")
     stop = None if args.max_seconds is None else (lambda rec: rec.train_seconds >= args.max_seconds)
     locomotion.train_behaviour_sac(args.task, lp, args.root, preset.seed, env, True, resume, stop)
+    if lp.medium_rule == "d4rl_level" and args.medium_candidates:
+        refined = refine_medium_pick(args.task, args.root, env, lp, preset.seed, args.medium_candidates,
+                                     args.medium_episodes)
+        print(json.dumps({"medium_refinement": refined}))
     out_folder = args.out if args.out is not None else preset_bundle_folder(args.preset)
     out = export_bundle(args.task, args.root, out_folder, env.observation_size, env.action_size)
     print(json.dumps({"bundle": out}))

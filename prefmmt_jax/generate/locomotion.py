@@ -212,6 +212,29 @@ def choose_medium(records: List[sac.CheckpointRecord], fraction: float,
                             expected=f"one of {MEDIUM_RULES}")
 
 
+def refine_medium(records: List[sac.CheckpointRecord], expert: sac.CheckpointRecord, level_return: float,
+                  sampled_means: Callable[[sac.CheckpointRecord], float], candidates: int) -> Dict:
+    """The ``d4rl_level`` medium pick made again on longer evaluations.
+
+    A checkpoint's ``sampled_return`` is the mean of a few episodes (the preset's ``eval_episodes``),
+    and a policy that sometimes falls has a return spread of about its mean: the checkpoint nearest
+    the level by that figure is often a lucky one, whose dataset then sits well below the level.
+    So the ``candidates`` checkpoints before ``expert`` nearest the level by ``sampled_return`` are
+    evaluated again (``sampled_means(record)``: the mean sampled-action return of many episodes)
+    and the one nearest the level by that is the medium checkpoint.
+    Returns ``{"medium_index", "candidates", "sampled_means"}`` (means keyed by checkpoint index)."""
+    if candidates < 1:
+        raise PrefMMTInputError("the medium refinement needs at least one candidate", field="candidates",
+                                expected=">= 1")
+    first = choose_medium(records, 0.0, expert, "d4rl_level", level_return)      # checks the records
+    earlier = [r for r in records if r.index < expert.index]
+    near = sorted(earlier, key=lambda r: (abs(r.sampled_return - level_return), r.index))[:candidates]
+    means = {r.index: float(sampled_means(r)) for r in sorted(near, key=lambda r: r.index)}
+    best = min(means, key=lambda i: (abs(means[i] - level_return), i))
+    return {"medium_index": int(best), "first_pick": int(first.index), "candidates": sorted(means),
+            "sampled_means": {str(i): m for i, m in means.items()}}
+
+
 def medium_level_return(task: str, preset: LocomotionPreset) -> Optional[float]:
     """The raw return the medium pick aims at under ``preset.medium_rule`` (None for "fraction")."""
     if preset.medium_rule != "d4rl_level":
