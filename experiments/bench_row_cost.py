@@ -1,7 +1,7 @@
 """What one Table 1 row's reward-training stage costs, as the runner runs it, and what the fused loop saves.
 
 For each model (paper presets, T 100, obs 11 / act 3 like hopper) this times `fit_many_seeds` with
-the runner's settings: 100 training pairs (one step an epoch), PT's held-out pairs (the last 10 %
+the runner's settings (a warm call: the second of two, so compiles are left out): 100 training pairs (one step an epoch), PT's held-out pairs (the last 10 %
 of them) evaluated every 5 epochs, best-on-held-out kept. Three programs, each called twice (the
 first call compiles), `--epochs` epochs a call:
   * host:  5 seeds vmapped, one device call and one host round trip per evaluation (the baseline);
@@ -11,7 +11,7 @@ first call compiles), `--epochs` epochs a call:
 It prints the warm seconds per epoch, fused/host, vmapped/separate per seed, and the projected stage
 time of the protocol (10,000 epochs x 5 seeds, fused).
 
-    python experiments/bench_row_cost.py --models PrefMMT,PT          # GPU
+    python experiments/bench_row_cost.py --models PrefMMT,PT          # GPU, 2000 epochs a fit
     python experiments/bench_row_cost.py --quick                      # CPU smoke run (tiny models, T 10)
 
 The last line printed is one JSON object with every number.
@@ -81,7 +81,10 @@ def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true")
     p.add_argument("--models", default="PrefMMT,PT,PrefIntra,PrefInter,PrefLSTM,MR")
-    p.add_argument("--epochs", type=int, default=200)
+    # The fused loop makes CALLS_PER_FIT (20) device calls a fit, the host loop one per evaluation
+    # (every 5 epochs): below 100 epochs the two make the same calls. 2000 epochs give the fused
+    # loop 100 epochs a call (the protocol's 10,000 give it 500).
+    p.add_argument("--epochs", type=int, default=2000)
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--protocol_epochs", type=int, default=10_000)
     args = p.parse_args(argv)

@@ -400,6 +400,23 @@ def test_fused_fit_keeps_the_same_epoch_and_params_as_the_host_loop():
     np.testing.assert_array_equal(no_held[True].best_epoch, no_held[False].best_epoch)
 
 
+def test_init_many_compiles_once_per_configuration():
+    """A second fit of the same model and settings reuses init_many's program (a new closure a call
+    compiled it again: 2.4 s of each warm tiny fit on a CPU); another model gets its own, and the
+    reused program gives the same initial state."""
+    cfg = default_train_config("MR", batch_size=4, n_epochs=2, query_len=5, num_query=10, eval_every=1)
+    hp = default_hparams("MR")
+    first = trainer.init_many(MR_CFG, cfg, hp, 3, 2, seeds=[0, 1])
+    before = trainer._init_program.cache_info()
+    again = trainer.init_many(MR_CFG, cfg, hp, 3, 2, seeds=[0, 1])
+    after = trainer._init_program.cache_info()
+    assert after.hits == before.hits + 1 and after.misses == before.misses
+    for a, b in zip(jax.tree_util.tree_leaves(first.params), jax.tree_util.tree_leaves(again.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    trainer.init_many(MR_CFG, cfg, hp, 4, 2, seeds=[0, 1])          # other dims: another program
+    assert trainer._init_program.cache_info().misses == after.misses + 1
+
+
 # --------------------------------------------------------------------------- learning
 
 def test_models_learn_a_non_markovian_rule():

@@ -25,6 +25,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 from typing import Any, Callable, Sequence
@@ -359,11 +360,17 @@ def init_many(model_cfg, train_cfg: RewardTrainConfig, hparams: RewardHparams, o
     keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
     hp = check_reward_hparams(hparams).as_arrays()
     hp = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (len(seeds),)), hp)
+    return _init_program(model_cfg, train_cfg, int(obs_dim), int(act_dim))(keys, hp)
 
+
+@functools.lru_cache(maxsize=32)
+def _init_program(model_cfg, train_cfg: RewardTrainConfig, obs_dim: int, act_dim: int):
+    """init_many's compiled program, one per configuration: a new closure each call would compile
+    again (seconds on a CPU, tens of seconds for the paper models on a GPU)."""
     def one(key, hparams_one):
         return init_state(model_cfg, train_cfg, hparams_one, obs_dim, act_dim, key)
 
-    return jax.jit(jax.vmap(one))(keys, hp)
+    return jax.jit(jax.vmap(one))
 
 
 # ---------------------------------------------------------------------------------------------
