@@ -92,3 +92,21 @@ def test_lane_replays_alone_and_reset_ignores_history(task):
         narrow.set_first_lane(0)
         assert same(ref, replay(narrow, slice(0, 1), seed=7), lane=0)
         assert not same(ref, replay(narrow, slice(0, 1), seed=8), lane=0)
+
+
+def test_scripted_policy_keeps_metaworlds_gain_warning_out_of_the_logs():
+    """button-press's scripted policy saturates its gain in the first steps, and MetaWorld warns each
+    time a process meets it; the scripted policy silences that one warning and no other."""
+    import warnings
+    from prefmmt_jax.envs.metaworld import make_metaworld_env
+    env = make_metaworld_env("button-press", seed=0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        policy = scripted_policy("button-press")
+        obs, _ = env.reset()
+        for _ in range(20):
+            obs, *_ = env.step(policy(obs[None])[0])
+        warnings.warn("another warning", UserWarning)
+    messages = [str(w.message) for w in caught]
+    assert not any("may be too high" in m for m in messages)
+    assert "another warning" in messages

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import warnings
 from typing import Callable, Optional
 
 import numpy as np
@@ -276,6 +277,10 @@ def scripted_policy(task: str) -> Callable[[np.ndarray], np.ndarray]:
     """MetaWorld's scripted expert for ``task`` as a batched policy (obs [n, 39] -> actions [n, 4])."""
     from metaworld.policies import ENV_POLICY_MAP
 
+    # MetaWorld's move() warns when its gain saturates the action, which the env clips (as it says):
+    # one line per process and task, dozens in a parallel build's log, with nothing to act on.
+    warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning,
+                            module=r"metaworld\.policies")
     expert = ENV_POLICY_MAP[f"{canonical_metaworld_task(task)}-v3"]()
 
     def policy(obs: np.ndarray) -> np.ndarray:
