@@ -213,3 +213,66 @@ def test_table1_programs_of_one_task_share_one_compiled_rollout():
         jax.vmap(lambda k: wider.init(k, np.zeros((1, 3), np.float32))["params"])(jax.random.split(jax.random.PRNGKey(4), 2)),
         jax.random.split(jax.random.PRNGKey(5), 2))
     assert compiled() == (made + 2, programs + 2)
+
+
+def test_deferred_evaluation_scores_what_the_inline_one_scores(monkeypatch):
+    """MJX tasks evaluate after training: every point's actor is kept and the points are rolled out
+    together, in calls of at most MAX_DEFERRED_LANES lanes (here 2 points a call, the last call
+    filled up). The histories, details and logged rows are the inline evaluation's."""
+    import types
+
+    import jax
+    import jax.numpy as jnp
+    from test_sac import PointMass
+
+    from prefmmt_jax.envs import registry
+    from prefmmt_jax.rl.networks import NormalTanhPolicy
+    from prefmmt_jax.table1 import stages
+
+    registry.register("pointmass-deferred", lambda: PointMass(), overwrite=True)
+    actor = NormalTanhPolicy(hidden_dims=(8,), action_dim=1, dropout=0.0)
+    params = jax.vmap(lambda k: actor.init(k, np.zeros((1, 3), np.float32))["params"])(
+        jax.random.split(jax.random.PRNGKey(0), 3))
+    start = types.SimpleNamespace(actor=types.SimpleNamespace(params=params))
+
+    def update(st, n):        # moves the policy, so that every point scores differently
+        moved = jax.tree_util.tree_map(lambda x: x * 1.3 + 0.05 * n, st.actor.params)
+        return types.SimpleNamespace(actor=types.SimpleNamespace(params=moved)), {"actor_loss": jnp.zeros(3)}
+
+    cfg = types.SimpleNamespace(eval_schedule=lambda name: types.SimpleNamespace(every=2, episodes=4),
+                                iql_chunk=1, eval_max_steps=None)
+    data = types.SimpleNamespace(spec=types.SimpleNamespace(name="pointmass-deferred"),
+                                 reference_source="d4rl", reference_path=None)
+    calls = {}
+    base = stages.RunEvaluator
+
+    def run(deferred):
+        class ReturnsEvaluator(base):
+            def __init__(self, *args):
+                super().__init__(*args)
+                assert self.deferred                  # an MJX task defers by default
+                self.deferred = deferred
+
+            def _score(self, returns, success):
+                return float(np.mean(returns))
+
+            def __call__(self, params, keys):
+                calls.setdefault(deferred, []).append(int(keys.shape[0]))
+                return super().__call__(params, keys)
+
+        monkeypatch.setattr(stages, "RunEvaluator", ReturnsEvaluator)
+        rows = []
+        out = stages._train_and_evaluate(cfg, data, actor, update, start, 7, (0, 1, 2), 3, "t",
+                                         ("IQL", "MR", "PT"), rows.append)
+        return out, rows
+
+    monkeypatch.setattr(stages, "MAX_DEFERRED_LANES", 2 * 3 * 4)
+    (inline_h, inline_x, _, _), inline_rows = run(False)
+    (deferred_h, deferred_x, _, seconds), deferred_rows = run(True)
+    assert [s for s, _ in inline_h[0]] == [2, 4, 6, 7]
+    assert len({score for h in inline_h for _, score in h}) == 12
+    assert calls[False] == [3, 3, 3, 3] and calls[True] == [6, 6]
+    np.testing.assert_allclose(np.array(deferred_h), np.array(inline_h), rtol=1e-6)
+    assert [[sorted(d) for d in run_x] for run_x in deferred_x] == [[sorted(d) for d in run_x] for run_x in inline_x]
+    assert [(r["method"], r["step"]) for r in deferred_rows] == [(r["method"], r["step"]) for r in inline_rows]
+    assert seconds["eval"] > 0

@@ -305,6 +305,9 @@ class RunEvaluator:
         self.reference_path = data.reference_path
         self._vmapped = None
         self._batch = None
+        # MJX rollouts are latency-bound (an AntMaze step takes about 0.2 s at 64 lanes and at 1024):
+        # _train_and_evaluate keeps each evaluation point's actor and rolls out every point at once
+        self.deferred = self.kind == "mjx"
 
     def _score(self, returns, success):
         from prefmmt_jax.envs import reference_scores
@@ -381,6 +384,10 @@ def _run_context(cfg: Table1Config, data: TaskData) -> dict:
     return out
 
 
+# at most this many MJX lanes (points x runs x episodes) in one deferred evaluation call
+MAX_DEFERRED_LANES = 16_384
+
+
 def _run_keys(seeds, tag):
     return jnp.stack([jax.random.fold_in(jax.random.PRNGKey(int(s)), tag) for s in seeds])
 
@@ -436,29 +443,71 @@ def _train_and_evaluate(cfg: Table1Config, data: TaskData, actor, update, states
     {"train", "eval"} of the program (compiles included)."""
     from prefmmt_jax.rl.iql import drive_chunks
 
+    from prefmmt_jax.finite import check_finite_scores
+
     schedule = cfg.eval_schedule(data.spec.name)
     evaluator = RunEvaluator(cfg, data, evaluation_policy(actor), schedule.episodes)
     eval_keys = _run_keys(seeds, _EVAL_TAG)
     histories = [[] for _ in range(n_real)]
     extras = [[] for _ in range(n_real)]
     seconds = {"train": 0.0, "eval": 0.0}
+    points = _eval_points(total, schedule.every)
+    point_keys = lambda stop: jax.vmap(lambda k: jax.random.fold_in(k, stop))(eval_keys)
 
-    def evaluate(states, stop):
-        keys = jax.vmap(lambda k: jax.random.fold_in(k, stop))(eval_keys)
-        scores, ext = evaluator(states.actor.params, keys)   # padded + sharded params
-        if not np.all(np.isfinite(np.asarray(scores[:n_real], np.float64))):
-            return scores                                    # the driver raises; nothing is kept
+    def keep(stop, scores, ext):
         for r in range(n_real):
             histories[r].append((stop, scores[r]))
             extras[r].append(ext[r])
             if on_eval is not None:
                 on_eval(dict(task=data.spec.name, method=names[r], seed=int(seeds[r]), step=stop,
                              score=scores[r], **ext[r]))
+
+    def evaluate(states, stop):
+        scores, ext = evaluator(states.actor.params, point_keys(stop))   # padded + sharded params
+        if not np.all(np.isfinite(np.asarray(scores[:n_real], np.float64))):
+            return scores                                    # the driver raises; nothing is kept
+        keep(stop, scores, ext)
         return scores
 
-    states, _, metrics = drive_chunks(update, states, total, None, evaluate, cfg.iql_chunk, progress_on(),
-                                      desc, eval_at=_eval_points(total, schedule.every), n_runs=n_real,
-                                      seconds=seconds)
+    if not getattr(evaluator, "deferred", False):
+        states, _, metrics = drive_chunks(update, states, total, None, evaluate, cfg.iql_chunk, progress_on(),
+                                          desc, eval_at=points, n_runs=n_real, seconds=seconds)
+    else:
+        # The same policies and keys as above, evaluated after training: the actor of every point is
+        # kept (a copy: the update may donate its buffers), then rolled out in as few calls as fit
+        # MAX_DEFERRED_LANES, so an evaluation costs the latency of one rollout, not one per point.
+        kept, done = [], [0]
+
+        def update_and_keep(st, n):
+            st, metrics = update(st, n)
+            done[0] += n
+            if done[0] in points:
+                kept.append((done[0], jax.tree_util.tree_map(lambda x: jnp.copy(par.unpad(x, n_real)),
+                                                             st.actor.params)))
+            return st, metrics
+
+        states, _, metrics = drive_chunks(update_and_keep, states, total, None, None, cfg.iql_chunk,
+                                          progress_on(), desc, eval_at=points, n_runs=n_real, seconds=seconds)
+        from prefmmt_jax.progress import progress_bar
+
+        t0 = time.perf_counter()
+        per_call = max(1, MAX_DEFERRED_LANES // max(1, n_real * schedule.episodes))
+        n_calls = -(-len(kept) // per_call)
+        per_call = -(-len(kept) // n_calls)              # even groups; the last one is filled up
+        with progress_bar(total=len(kept), progress=progress_on(), desc=f"{desc} evaluation",
+                          unit="point") as bar:
+            for first in range(0, len(kept), per_call):
+                group = kept[first:first + per_call]
+                filled = group + [group[-1]] * (per_call - len(group))   # one shape: one compile
+                params = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *[p for _, p in filled])
+                keys = jnp.concatenate([point_keys(stop) for stop, _ in filled])
+                scores, ext = evaluator(params, keys)
+                for g, (stop, _) in enumerate(group):
+                    rows = slice(g * n_real, (g + 1) * n_real)
+                    check_finite_scores(np.asarray(scores[rows], np.float64), desc, stop)
+                    keep(stop, scores[rows], ext[rows])
+                bar.update(len(group))
+        seconds["eval"] += time.perf_counter() - t0
     evaluator.close()
     return histories, extras, metrics, {k: round(v, 2) for k, v in seconds.items()}
 
