@@ -24,9 +24,9 @@ install-test: system-packages
 	$(PYTHON) -m pip install -c constraints/cpu.txt -e ".[test,envs,minari,tracking,label-test]"
 
 # Two workers, each test module on one of them: a module's compiled programs and fixtures are
-# made once (MJX compiles take most of the run on a CPU).
+# made once (MJX compiles take most of the run on a CPU). The 15 slowest are listed at the end.
 test:
-	$(PYTHON) -m pytest -q -n 2 --dist loadscope tests
+	$(PYTHON) -m pytest -q -n 2 --dist loadscope --durations=15 tests
 
 # Table 1 of the paper. QUICK=1: the small CPU preset on the embedded default data.
 reproduce-table1:
