@@ -110,10 +110,7 @@ def refine_medium_pick(task: str, root: str, env, preset: LocomotionPreset, seed
     if summary.get("medium_rule") != "d4rl_level":
         raise PrefMMTInputError("only the d4rl_level medium pick is refined", file=summary_path,
                                 field="medium_rule", expected="d4rl_level")
-    records = [sac.CheckpointRecord(**{k: c.get(k) for k in ("index", "env_steps", "transitions", "updates",
-                                                             "eval_return", "eval_returns", "path",
-                                                             "train_seconds", "sampled_return")})
-               for c in summary["checkpoints"]]
+    records = [sac.CheckpointRecord(**c) for c in summary["checkpoints"]]   # written by dataclasses.asdict
     hidden = tuple(summary["sac_config"]["hidden_dims"])
     cfg = dataclasses.replace(preset.sac, episode_length=preset.episode_length)
     key = jax.random.fold_in(locomotion.task_keys(task, seed)[0], 11)

@@ -23,7 +23,8 @@ import numpy as np
 from prefmmt_jax import parallel as par
 from prefmmt_jax.data import content_hash
 from prefmmt_jax.errors import PrefMMTInputError
-from prefmmt_jax.progress import progress_on
+from prefmmt_jax.finite import check_finite_scores
+from prefmmt_jax.progress import progress_bar, progress_on
 from prefmmt_jax.table1.config import Table1Config, Task
 from prefmmt_jax.table1.locations import analysis_dir, reward_fingerprint
 from prefmmt_jax.table1.records import RunResult
@@ -443,8 +444,6 @@ def _train_and_evaluate(cfg: Table1Config, data: TaskData, actor, update, states
     {"train", "eval"} of the program (compiles included)."""
     from prefmmt_jax.rl.iql import drive_chunks
 
-    from prefmmt_jax.finite import check_finite_scores
-
     schedule = cfg.eval_schedule(data.spec.name)
     evaluator = RunEvaluator(cfg, data, evaluation_policy(actor), schedule.episodes)
     eval_keys = _run_keys(seeds, _EVAL_TAG)
@@ -488,28 +487,31 @@ def _train_and_evaluate(cfg: Table1Config, data: TaskData, actor, update, states
 
         states, _, metrics = drive_chunks(update_and_keep, states, total, None, None, cfg.iql_chunk,
                                           progress_on(), desc, eval_at=points, n_runs=n_real, seconds=seconds)
-        from prefmmt_jax.progress import progress_bar
-
         t0 = time.perf_counter()
-        per_call = max(1, MAX_DEFERRED_LANES // max(1, n_real * schedule.episodes))
-        n_calls = -(-len(kept) // per_call)
-        per_call = -(-len(kept) // n_calls)              # even groups; the last one is filled up
-        with progress_bar(total=len(kept), progress=progress_on(), desc=f"{desc} evaluation",
-                          unit="point") as bar:
-            for first in range(0, len(kept), per_call):
-                group = kept[first:first + per_call]
-                filled = group + [group[-1]] * (per_call - len(group))   # one shape: one compile
-                params = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *[p for _, p in filled])
-                keys = jnp.concatenate([point_keys(stop) for stop, _ in filled])
-                scores, ext = evaluator(params, keys)
-                for g, (stop, _) in enumerate(group):
-                    rows = slice(g * n_real, (g + 1) * n_real)
-                    check_finite_scores(np.asarray(scores[rows], np.float64), desc, stop)
-                    keep(stop, scores[rows], ext[rows])
-                bar.update(len(group))
+        _evaluate_kept(evaluator, kept, n_real, schedule.episodes, point_keys, keep, desc)
         seconds["eval"] += time.perf_counter() - t0
     evaluator.close()
     return histories, extras, metrics, {k: round(v, 2) for k, v in seconds.items()}
+
+
+def _evaluate_kept(evaluator, kept, n_real: int, episodes: int, point_keys, keep, desc: str) -> None:
+    """Roll out the kept ``(step, actor params of the n_real runs)`` of every evaluation point in
+    groups of equal size that fit ``MAX_DEFERRED_LANES`` (the last one filled up: one shape, one
+    compile), and hand each point's scores to ``keep(step, scores, details)`` in order."""
+    per_call = max(1, MAX_DEFERRED_LANES // max(1, n_real * episodes))
+    n_calls = -(-len(kept) // per_call)
+    per_call = -(-len(kept) // n_calls)
+    with progress_bar(total=len(kept), progress=progress_on(), desc=f"{desc} evaluation", unit="point") as bar:
+        for first in range(0, len(kept), per_call):
+            group = kept[first:first + per_call]
+            filled = group + [group[-1]] * (per_call - len(group))
+            params = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *[p for _, p in filled])
+            scores, ext = evaluator(params, jnp.concatenate([point_keys(stop) for stop, _ in filled]))
+            for g, (stop, _) in enumerate(group):
+                rows = slice(g * n_real, (g + 1) * n_real)
+                check_finite_scores(np.asarray(scores[rows], np.float64), desc, stop)
+                keep(stop, scores[rows], ext[rows])
+            bar.update(len(group))
 
 
 # ----------------------------------------------------------------------------- CPL
