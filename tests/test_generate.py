@@ -531,3 +531,54 @@ def test_two_builders_of_one_task_family_build_it_once(tmp_path, monkeypatch, ca
     assert sac_calls == ["hopper"]
     assert results["first"] == results["second"]
     assert "waiting for another build of hopper" in capsys.readouterr().err
+
+
+def test_button_press_data_expert_presses_with_the_gripper_centre():
+    """MetaWorld's scripted press keeps the gripper's centre ~11 cm from the button, outside the 5 cm
+    the reward's press term needs; the data expert presses with it, so its reward pays the press."""
+    from prefmmt_jax.envs.metaworld import MetaWorldBatch, scripted_policy
+    from prefmmt_jax.generate import metaworld_experts as mx
+
+    with MetaWorldBatch("button-press", 3, seed=4) as batch:
+        scripted = batch.rollout(scripted_policy("button-press"), seed=9, record=True, max_steps=150)
+        centred = batch.rollout(mx.centred_button_press, seed=9, record=True, max_steps=150)
+        tcp_to_button = [np.linalg.norm(e.unwrapped.tcp_center - e.unwrapped._get_pos_objects())
+                         for e in batch.vec.envs]
+    assert centred.success.min() == 1.0 and scripted.success.min() == 1.0
+    assert max(tcp_to_button) < 0.05
+    # after the press (the last 50 steps): the press term (+8 at most) is paid to the centred press only
+    assert centred.rewards[:, -50:].mean() > 6.0 > 2.0 > scripted.rewards[:, -50:].mean()
+
+
+def test_only_button_press_has_its_own_data_expert():
+    from prefmmt_jax.envs.metaworld import scripted_policy
+    from prefmmt_jax.generate import metaworld_experts as mx
+
+    assert mx.expert_recipe("button-press") == {"expert": "centred_button_press_v1"}
+    assert mx.data_expert("metaworld_button-press-v2") is mx.centred_button_press
+    obs = np.zeros((1, 39))
+    obs[0, :3], obs[0, 4:7] = (0.0, 0.6, 0.2), (0.0, 0.8, 0.12)
+    for task in ("sweep-into", "drawer-open", "window-close"):
+        assert mx.expert_recipe(task) == {}           # their recipe hashes stay as they were
+        np.testing.assert_array_equal(mx.data_expert(task)(obs), scripted_policy(task)(obs))
+
+
+def test_button_press_parallel_build_runs_the_same_experts_as_one_process():
+    """Workers run button-press's own levels with its data expert and the cross-task episodes
+    (drawer-open's, sweep-into's) with MetaWorld's scripted policies, as one process does."""
+    import dataclasses
+
+    from prefmmt_jax.generate import metaworld as gm
+
+    mw = dataclasses.replace(PRESET.metaworld, noise_levels=(0.1,), episodes_per_level=4, n_envs=2,
+                             episode_length=40, include_random=False, include_cross_task=True)
+    one, _ = gm.collect_task("button-press", mw, 2, progress=False, workers=1)
+    two, _ = gm.collect_task("button-press", mw, 2, progress=False, workers=2)
+    for name in one:
+        assert two[name].tobytes() == one[name].tobytes(), name
+    # the own level's hand ends 1.5 cm above the button's centre (the data expert's aim; MetaWorld's
+    # scripted press aims 7 cm below it)
+    last = one["observations"].reshape(-1, 40, 39)[:, -1]
+    own = one["infos/noise"].reshape(-1, 40)[:, 0] == 0.1
+    assert own.sum() == 4 and (~own).sum() == 4
+    np.testing.assert_allclose(last[own, 2] - last[own, 6], 0.015, atol=0.01)

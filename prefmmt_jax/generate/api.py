@@ -27,7 +27,7 @@ from prefmmt_jax import tasks as catalogue
 from prefmmt_jax.data.atomic import make_dirs
 from prefmmt_jax.data.lock import file_lock
 from prefmmt_jax.errors import PrefMMTInputError
-from prefmmt_jax.generate import locomotion, metaworld
+from prefmmt_jax.generate import locomotion, metaworld, metaworld_experts
 from prefmmt_jax.generate.manifest import Manifest
 from prefmmt_jax.generate.preferences import build_labels, label_outputs, label_paths
 from prefmmt_jax.paths import data_cache_dir, preset_root
@@ -158,7 +158,8 @@ def build(preset: str, tasks: Iterable[str], cache_dir=None, progress: bool = Tr
             else:
                 path = metaworld.dataset_path(root, base)
                 ref_path = os.path.join(root, "references", f"{base}.json")
-                h = recipe_hash("metaworld", base, preset, mw_preset, spec.seed, {"layout": metaworld.DATA_LAYOUT})
+                h = recipe_hash("metaworld", base, preset, mw_preset, spec.seed,
+                                {"layout": metaworld.DATA_LAYOUT, **metaworld_experts.expert_recipe(base)})
 
                 def build_mw(b=base):
                     stats = metaworld.build_task(b, mw_preset, preset, root, spec.seed, progress)

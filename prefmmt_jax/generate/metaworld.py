@@ -35,6 +35,7 @@ from prefmmt_jax import tasks as catalogue
 from prefmmt_jax.data.atomic import atomic_write_bytes
 from prefmmt_jax.data.d4rl import write_d4rl_hdf5
 from prefmmt_jax.errors import PrefMMTInputError
+from prefmmt_jax.generate.metaworld_experts import data_expert, expert_description
 from prefmmt_jax.generate.presets import MetaWorldPreset
 
 TASKS = catalogue.METAWORLD_TASKS    # the task catalogue (prefmmt_jax.tasks)
@@ -149,7 +150,7 @@ def _sync_batches(task, preset, seed, plan, rng, cross_sigma):
     """Every batch in one process: ``n_envs`` lanes stepped together, the policy drawing noise as it acts."""
     from prefmmt_jax.envs.metaworld import MetaWorldBatch, scripted_policy
 
-    expert = scripted_policy(task)
+    expert = data_expert(task)
     experts = {t: scripted_policy(t) for t in {p.source for p in plan if p.source is not None}}
     with MetaWorldBatch(task, preset.n_envs, seed=seed) as batch:
         for p in plan:
@@ -193,7 +194,9 @@ def _run_lanes(unit: _Lanes):
     batch = _WORKER_ENVS[unit.task, width]
     batch.set_first_lane(unit.first_lane)
     if unit.policy_task is not None and unit.policy_task not in _WORKER_EXPERTS:
-        _WORKER_EXPERTS[unit.policy_task] = scripted_policy(unit.policy_task)
+        # a cross-task policy never names the env's own task (collect_task's ``others``)
+        _WORKER_EXPERTS[unit.policy_task] = (data_expert(unit.policy_task) if unit.policy_task == unit.task
+                                             else scripted_policy(unit.policy_task))
     expert = _WORKER_EXPERTS.get(unit.policy_task)
     step = iter(range(unit.steps))
 
@@ -324,7 +327,7 @@ def build_task(task: str, preset: MetaWorldPreset, preset_name: str, root: str, 
         raise PrefMMTInputError(f"unknown MetaWorld task {task!r}", field="task", expected=f"one of {TASKS}")
     rows, stats = collect_task(task, preset, seed, progress)
     attrs = {"env": task, "task": task,
-             "policy": "metaworld scripted expert + Gaussian action noise; uniform random"
+             "policy": f"{expert_description(task)} + Gaussian action noise; uniform random"
                        + ("; other tasks' scripted policies (cross-task)" if preset.include_cross_task else ""),
              "recipe": "IPL-style noisy scripted rollouts (noise levels x episodes) + random episodes"
                        + (" + cross-task episodes" if preset.include_cross_task else ""),
@@ -344,7 +347,7 @@ def reference_returns(task: str, stats: Dict, root: str) -> str:
              "random_success": stats.get("random", {}).get("success_rate"),
              "expert": stats[lowest]["mean_return"] if lowest else None,
              "expert_success": stats[lowest]["success_rate"] if lowest else None,
-             "expert_policy": f"scripted, {lowest}", "levels": stats,
+             "expert_policy": f"{expert_description(task)}, {lowest}", "levels": stats,
              "note": "MetaWorld is scored by success rate; returns are for reference only"}
     path = os.path.join(root, "references", f"{task}.json")
     atomic_write_bytes(path, json.dumps(entry, indent=1).encode())
