@@ -98,7 +98,8 @@ def test_runner_resumes_after_a_kill_without_redoing_finished_runs(tmp_path):
     assert n_trained_before == 2 * 6 * 2          # both tasks' reward models (6 methods x 2 seeds)
 
     records = run_table1(cfg, stages, progress=False, log=lambda *_: None, write_outputs=write_outputs_for)
-    assert calls[("load", "hopper-medium-replay")] == 1      # finished task not touched again
+    # the finished task is loaded (are its data still the records' data?) but nothing of it reruns
+    assert calls[("load", "hopper-medium-replay")] == 2
     assert calls[("iql", "hopper-medium-replay")] == 1
     assert calls[("iql", "walker2d-medium-expert")] == 2      # the killed program reran
     assert len(trained) == n_trained_before + 6 * 2           # only drawer-open trained anew:
@@ -113,10 +114,12 @@ def test_runner_resumes_after_a_kill_without_redoing_finished_runs(tmp_path):
         assert r.score == 10.0 * tcfg.METHODS.index(r.method) + r.seed
         assert r.source == "generated" and r.preset == "quick"
 
-    # a third call has nothing to do
+    # a third call has nothing to do: it loads each task once (to check its data) and runs nothing
     before = dict(calls)
     run_table1(cfg, stages, progress=False, log=lambda *_: None, write_outputs=write_outputs_for)
-    assert dict(calls) == before
+    loads = {k for k in calls if k[0] == "load"}
+    assert {k: v for k, v in calls.items() if k not in loads} == {k: v for k, v in before.items() if k not in loads}
+    assert all(calls[k] == before.get(k, 0) + 1 for k in loads) and len(loads) == 3
     for ext in ("md", "csv", "tex"):
         assert (pathlib.Path(cfg.results_dir) / f"table1.{ext}").stat().st_size > 0
     assert (pathlib.Path(cfg.results_dir) / "curves_drawer-open.png").read_bytes()[:4] == b"\x89PNG"
@@ -179,7 +182,7 @@ def test_runner_redoes_runs_made_on_other_data_and_the_table_shows_one_dataset(t
     hashed = dataclasses.replace(stages, load_task=load_task)
     run_table1(cfg, hashed, progress=False, log=lambda *_: None)
     build["hash"] = "bbbb"                                  # the data rebuilt, differently
-    more = cfg.replace(seeds=(0, 1))                        # a new seed makes the task load again
+    more = cfg.replace(seeds=(0, 1))
     lines = []
     run_table1(more, hashed, progress=False, log=lines.append)
     assert any("2 finished runs were made on other data (data_hash aaaa)" in l for l in lines)
@@ -196,10 +199,19 @@ def test_runner_redoes_runs_made_on_other_data_and_the_table_shows_one_dataset(t
     from prefmmt_jax.table1.records import current_records
     assert {r.data_hash for r in current_records(store, more, log=said.append)} == {"bbbb"}
     assert said == ["[hopper-medium-replay] the table shows the runs on data bbbb; set aside: 2 on aaaa"]
-    # nothing pending now: a rerun does not load the task
-    before = calls[("load", "hopper-medium-replay")]
+    # nothing pending: a rerun still loads the task, to see whether its data are the records' data;
+    # on the same data it runs nothing
+    before, iql_calls = calls[("load", "hopper-medium-replay")], calls[("iql", "hopper-medium-replay")]
     run_table1(more, hashed, progress=False, log=lambda *_: None)
-    assert calls[("load", "hopper-medium-replay")] == before
+    assert calls[("load", "hopper-medium-replay")] == before + 1
+    assert calls[("iql", "hopper-medium-replay")] == iql_calls and len(ResultStore(
+        pathlib.Path(cfg.results_dir) / "table1.jsonl").read()) == 6
+    # on other data (a recipe changed since every run finished) it runs the whole row again
+    build["hash"] = "cccc"
+    lines = []
+    run_table1(more, hashed, progress=False, log=lines.append)
+    assert any("4 finished runs were made on other data" in l for l in lines)
+    assert {r.data_hash for r in selected_records(more)} == {"cccc"} and len(selected_records(more)) == 4
 
 
 def test_runner_analyses_every_trained_reward_model_and_prints_it_first(tmp_path):

@@ -158,6 +158,8 @@ def run_task(cfg: Table1Config, stages: Stages, spec: Task, todo: Sequence[tuple
 
     data = stages.load_task(cfg, spec)
     todo = list(todo) + redo_on_this_data(cfg, spec.name, store, data.data_hash, todo, log)
+    if not todo:
+        return written
     queries = stages.select_queries(cfg, data)
 
     # -- reward models, relabelled rewards; the oracle uses the task reward
@@ -260,8 +262,8 @@ def run_table1(cfg: Table1Config, stages: Stages, *, progress: bool = True,
         # whose signatures carry no flag
         with silenced(not progress):
             for spec in cfg.task_specs:
-                if not todo[spec.name]:
-                    continue
+                # a task with nothing pending still loads its data: records made on other data (a
+                # recipe that changed, a rebuild that came out different) are run again on it
                 run_task(cfg, stages, spec, todo[spec.name], store,
                          on_record=(lambda rec: bar.update(1)) if bar else None, log=log, rewards_only=rewards_only,
                          reports=reports)
