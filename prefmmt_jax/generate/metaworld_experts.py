@@ -8,8 +8,8 @@ episodes return about 450, less than a hand hovering in front of the button (up 
 so IQL with the task reward learns not to press. A policy trained on that reward (SAC, as CPL's and
 most offline MetaWorld data are) presses with the gripper's centre and an open gripper, which the
 reward's first term (``2 x hamacher(obs[3], near_button)``, obs[3] being the gripper's opening)
-also pays. ``centred_button_press`` does that: at the noise levels 0.1-1.0 it succeeds in 95-100 %
-of episodes and returns about 3,500-4,200 (measured 2026-12-24, 20 episodes a level; DATASETS.md).
+also pays. ``centred_button_press`` does that: at the noise levels 0.1-1.0 it succeeds in 94-100 %
+of episodes and returns about 3,500-4,250 (the `paper` build; DATASETS.md).
 
 Only a task's own levels use its data expert. Cross-task episodes (another task's policy in this
 task's env) keep MetaWorld's scripted policies, so the other tasks' datasets do not change.
