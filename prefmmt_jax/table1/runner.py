@@ -254,7 +254,8 @@ def run_table1(cfg: Table1Config, stages: Stages, *, progress: bool = True,
     if rewards_only:
         log(f"Table 1 ({cfg.preset}): the reward models of {total} pending runs")
     else:
-        log(f"Table 1 ({cfg.preset}): {total} of {n_all} runs to do, results in {results_path(cfg)}")
+        log(f"Table 1 ({cfg.preset}): {total} of {n_all} runs to do by the records (each task's data are "
+            f"checked as it loads: runs made on other data run again), results in {results_path(cfg)}")
     bar = _progress(total, progress and total > 0 and not rewards_only, "table1 runs")
     reports: dict[str, dict] = {}
     try:
