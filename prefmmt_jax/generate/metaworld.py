@@ -35,7 +35,7 @@ from prefmmt_jax import tasks as catalogue
 from prefmmt_jax.data.atomic import atomic_write_bytes
 from prefmmt_jax.data.d4rl import write_d4rl_hdf5
 from prefmmt_jax.errors import PrefMMTInputError
-from prefmmt_jax.generate.metaworld_experts import data_expert, expert_description
+from prefmmt_jax.generate.metaworld_experts import expert_description, policy_in
 from prefmmt_jax.generate.presets import MetaWorldPreset
 
 TASKS = catalogue.METAWORLD_TASKS    # the task catalogue (prefmmt_jax.tasks)
@@ -148,10 +148,10 @@ def _rollout_seed(seed: int, level_index: int, batch: int) -> int:
 
 def _sync_batches(task, preset, seed, plan, rng, cross_sigma):
     """Every batch in one process: ``n_envs`` lanes stepped together, the policy drawing noise as it acts."""
-    from prefmmt_jax.envs.metaworld import MetaWorldBatch, scripted_policy
+    from prefmmt_jax.envs.metaworld import MetaWorldBatch
 
-    expert = data_expert(task)
-    experts = {t: scripted_policy(t) for t in {p.source for p in plan if p.source is not None}}
+    expert = policy_in(task, task)
+    experts = {t: policy_in(task, t) for t in {p.source for p in plan if p.source is not None}}
     with MetaWorldBatch(task, preset.n_envs, seed=seed) as batch:
         for p in plan:
             if p.level == RANDOM_LEVEL:
@@ -173,7 +173,7 @@ def _sync_batches(task, preset, seed, plan, rng, cross_sigma):
 # Per worker process: one env batch per (task, width), re-laned for each unit (a reset does not
 # depend on earlier episodes, see envs.metaworld).
 _WORKER_ENVS: Dict[tuple, object] = {}
-_WORKER_EXPERTS: Dict[str, Callable] = {}
+_WORKER_EXPERTS: Dict[tuple, Callable] = {}
 
 
 def _worker_init() -> None:
@@ -186,18 +186,17 @@ def _worker_init() -> None:
 
 def _run_lanes(unit: _Lanes):
     """Some lanes of one batch in a worker: the env steps and actions those lanes have in the batch."""
-    from prefmmt_jax.envs.metaworld import MetaWorldBatch, scripted_policy
+    from prefmmt_jax.envs.metaworld import MetaWorldBatch
 
     width = unit.noise.shape[1]
     if (unit.task, width) not in _WORKER_ENVS:
         _WORKER_ENVS[unit.task, width] = MetaWorldBatch(unit.task, width)
     batch = _WORKER_ENVS[unit.task, width]
     batch.set_first_lane(unit.first_lane)
-    if unit.policy_task is not None and unit.policy_task not in _WORKER_EXPERTS:
-        # a cross-task policy never names the env's own task (collect_task's ``others``)
-        _WORKER_EXPERTS[unit.policy_task] = (data_expert(unit.policy_task) if unit.policy_task == unit.task
-                                             else scripted_policy(unit.policy_task))
-    expert = _WORKER_EXPERTS.get(unit.policy_task)
+    which = (unit.task, unit.policy_task)          # the env's own expert differs from MetaWorld's
+    if unit.policy_task is not None and which not in _WORKER_EXPERTS:
+        _WORKER_EXPERTS[which] = policy_in(*which)
+    expert = _WORKER_EXPERTS.get(which)
     step = iter(range(unit.steps))
 
     def policy(obs):       # noisy_policy / random_policy with the draws made in advance

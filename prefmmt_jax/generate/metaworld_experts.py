@@ -16,13 +16,9 @@ task's env) keep MetaWorld's scripted policies, so the other tasks' datasets do 
 """
 from __future__ import annotations
 
-from typing import Callable, Dict
+from typing import Callable, Dict, Tuple
 
 import numpy as np
-
-# Recipe entries of the tasks whose data expert is not MetaWorld's scripted policy. A task absent
-# here adds nothing to its recipe hash, so its datasets keep their hashes.
-_OWN_EXPERTS: Dict[str, str] = {"button-press": "centred_button_press_v1"}
 
 # Hand offset from the button's centre that puts the gripper's centre on it (the hand body sits
 # above the finger pads), and the push past the button's face once aligned.
@@ -51,26 +47,40 @@ def centred_button_press(obs: np.ndarray) -> np.ndarray:
     return np.stack([_centred_press_action(o) for o in np.asarray(obs, dtype=np.float64)])
 
 
+# The tasks whose data expert is not MetaWorld's scripted policy: (recipe entry, batched policy). A
+# task absent here adds nothing to its recipe hash, so its datasets keep their hashes.
+_OWN_EXPERTS: Dict[str, Tuple[str, Callable[[np.ndarray], np.ndarray]]] = {
+    "button-press": ("centred_button_press_v1", centred_button_press)}
+
+
+def _own_expert(task: str):
+    from prefmmt_jax.envs.metaworld import canonical_metaworld_task
+
+    return _OWN_EXPERTS.get(canonical_metaworld_task(task))
+
+
 def data_expert(task: str) -> Callable[[np.ndarray], np.ndarray]:
     """The expert of ``task``'s own noise levels (batched)."""
-    from prefmmt_jax.envs.metaworld import canonical_metaworld_task, scripted_policy
+    from prefmmt_jax.envs.metaworld import scripted_policy
 
-    name = _OWN_EXPERTS.get(canonical_metaworld_task(task))
-    if name == "centred_button_press_v1":
-        return centred_button_press
-    return scripted_policy(task)
+    own = _own_expert(task)
+    return own[1] if own else scripted_policy(task)
+
+
+def policy_in(env_task: str, policy_task: str) -> Callable[[np.ndarray], np.ndarray]:
+    """What runs ``policy_task``'s episodes in ``env_task``'s data: the env's own data expert, or
+    (cross-task) MetaWorld's scripted policy of the other task."""
+    from prefmmt_jax.envs.metaworld import scripted_policy
+
+    return data_expert(env_task) if policy_task == env_task else scripted_policy(policy_task)
 
 
 def expert_recipe(task: str) -> Dict[str, str]:
     """What the data expert adds to ``task``'s recipe hash: nothing for MetaWorld's own."""
-    from prefmmt_jax.envs.metaworld import canonical_metaworld_task
-
-    name = _OWN_EXPERTS.get(canonical_metaworld_task(task))
-    return {"expert": name} if name else {}
+    own = _own_expert(task)
+    return {"expert": own[0]} if own else {}
 
 
 def expert_description(task: str) -> str:
-    from prefmmt_jax.envs.metaworld import canonical_metaworld_task
-
-    name = _OWN_EXPERTS.get(canonical_metaworld_task(task))
-    return name.replace("_", " ") if name else "metaworld scripted expert"
+    own = _own_expert(task)
+    return own[0].replace("_", " ") if own else "metaworld scripted expert"
