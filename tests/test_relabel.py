@@ -1,5 +1,7 @@
 """Relabelling against a literal per-transition port of PT's loop; normalisation against hand values."""
+import os
 import pickle
+import sys
 
 import flax.linen as nn
 import jax
@@ -255,3 +257,48 @@ def test_relabel_runs_rejects_mixed_models():
         rl.relabel_runs(make_qdata(), [a, b], seq_len=4)
     with pytest.raises(PrefMMTInputError, match="no reward models"):
         rl.relabel_runs(make_qdata(), [], seq_len=4)
+
+
+def test_chunk_halves_until_the_program_fits_and_the_rewards_do_not_change(monkeypatch):
+    """A program over the memory budget is recompiled at half the chunk until it fits; the
+    relabel over smaller chunks gives the same rewards (the PrefMMT program at 5 x 4096 windows
+    of T = 100 needs ~35 GiB, more than an H100 has free beside a run's other buffers)."""
+    q = make_qdata(seed=7)
+    models = _tiny_models("PrefMMT", 2)
+    args = (rl._reward_model_apply(models[0].config, OBS, ACT),
+            jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[m.params for m in models]),
+            jnp.asarray(q["observations"]), jnp.asarray(q["actions"]),
+            jnp.zeros(len(q["observations"]), jnp.int32), jnp.int32(0))
+    static = dict(seq_len=4, label_mode="last", use_diff=False)
+    devices = jax.devices()[:1]
+    need = {c: rl._program_bytes(rl._device_chunk_runs.lower(*args, chunk_size=c, **static).compile())
+            for c in (16, 8, 4)}
+    assert need[16] > need[8] > need[4]                        # the measure grows with the chunk
+    chunk, _ = rl.planned_chunk(rl._device_chunk_runs, args, static, 16, devices, budget=need[16])
+    assert chunk == 16                                         # fits: kept
+    chunk, _ = rl.planned_chunk(rl._device_chunk_runs, args, static, 16, devices, budget=need[8])
+    assert chunk == 8
+    chunk, _ = rl.planned_chunk(rl._device_chunk_runs, args, static, 16, devices, budget=need[4] - 1)
+    assert chunk == 2                                          # 4 is one byte over: one more halving
+    chunk, _ = rl.planned_chunk(rl._device_chunk_runs, args, static, 16, devices, budget=1)
+    assert chunk == 1                                          # nothing fits: a chunk of one window
+
+    whole = rl.relabel_runs(q, models, seq_len=4, chunk_size=16)
+    monkeypatch.setattr(rl, "free_memory_bytes", lambda devices: int(need[4] / rl.RELABEL_MEMORY_SHARE))
+    rl._CHUNK_PLANS.clear()
+    seen = []
+    real = rl.planned_chunk
+    monkeypatch.setattr(rl, "planned_chunk", lambda *a, **k: seen.append(real(*a, **k)[0]) or real(*a, **k))
+    small = rl.relabel_runs(q, models, seq_len=4, chunk_size=16)
+    single = rl.relabel(q, models[1], seq_len=4, chunk_size=16)
+    assert seen[0] == 4 and seen[1] <= 8                       # both device paths planned below 16
+    np.testing.assert_allclose(small, whole, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(single, whole[1], rtol=1e-5, atol=1e-6 * np.abs(whole).max())
+
+
+def test_free_memory_is_known_on_this_host():
+    free = rl.free_memory_bytes(jax.devices())
+    if jax.devices()[0].platform == "cpu" and sys.platform == "linux":
+        assert 0 < free <= os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    else:
+        assert free is None or free > 0

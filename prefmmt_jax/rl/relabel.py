@@ -185,6 +185,68 @@ def _chunk_labels(reward_fn, observations, actions, positions, start, *, chunk_s
 _CHUNK_STATIC = ("chunk_size", "seq_len", "label_mode", "use_diff")
 _device_chunk = jax.jit(_chunk_labels, static_argnames=_CHUNK_STATIC)
 
+# A chunk's working memory grows with its windows and models (the paper's T = 100 windows of PT
+# or PrefMMT: ~7 GiB per 4096 windows and model), so the chunk is halved until the compiled
+# program needs at most this share of the devices' free memory.
+RELABEL_MEMORY_SHARE = 0.5
+_CHUNK_PLANS: dict = {}
+_MAX_CHUNK_PLANS = 16
+
+
+def free_memory_bytes(devices) -> Optional[int]:
+    """The least free memory of `devices`: the accelerator allocator's limit less what is in use;
+    on a CPU, the host's available memory; None where neither is known."""
+    free = []
+    for device in devices:
+        stats = device.memory_stats() if hasattr(device, "memory_stats") else None
+        if stats and "bytes_limit" in stats:
+            free.append(int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0)))
+        elif device.platform == "cpu" and hasattr(os, "sysconf"):
+            try:
+                free.append(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+            except (ValueError, OSError):
+                return None
+        else:
+            return None
+    return min(free) if free else None
+
+
+def _program_bytes(compiled) -> Optional[int]:
+    analysis = compiled.memory_analysis()
+    if analysis is None:
+        return None
+    return int(analysis.temp_size_in_bytes) + int(analysis.output_size_in_bytes)
+
+
+def planned_chunk(jitted, args, static: dict, chunk_size: int, devices,
+                  budget: Optional[int] = None):
+    """(chunk, compiled program) of the largest chunk <= `chunk_size`, halving, whose compiled
+    program needs at most `budget` bytes (default: RELABEL_MEMORY_SHARE of the devices' free
+    memory). `args` are the program's arguments before `chunk_size` (static ones included; the
+    compiled program takes the others). A chunk of 1 is kept whatever it needs. Plans are kept
+    per program, argument shapes and devices."""
+    if budget is None:
+        free = free_memory_bytes(devices)
+        budget = None if free is None else int(RELABEL_MEMORY_SHARE * free)
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    signature = tuple((x.shape, str(x.dtype)) if hasattr(x, "shape") else x for x in leaves)
+    key = (jitted, treedef, signature, tuple(sorted(static.items())), chunk_size,
+           tuple(str(d) for d in devices))
+    plan = _CHUNK_PLANS.get(key)
+    if plan is not None and (budget is None or plan[2] is None or plan[2] <= budget):
+        return plan[0], plan[1]
+    chunk = max(1, int(chunk_size))
+    while True:
+        compiled = jitted.lower(*args, chunk_size=chunk, **static).compile()
+        need = _program_bytes(compiled)
+        if budget is None or need is None or need <= budget or chunk == 1:
+            break
+        chunk = max(1, chunk // 2)
+    if len(_CHUNK_PLANS) >= _MAX_CHUNK_PLANS:
+        _CHUNK_PLANS.pop(next(iter(_CHUNK_PLANS)))
+    _CHUNK_PLANS[key] = (chunk, compiled, need)
+    return chunk, compiled
+
 
 @functools.partial(jax.jit, static_argnames=("apply_fn",) + _CHUNK_STATIC)
 def _device_chunk_runs(apply_fn, params_stacked, observations, actions, positions, start, **static):
@@ -233,18 +295,17 @@ def relabel(qdata: Mapping[str, np.ndarray], reward_fn, seq_len: int = 25, label
     """New reward for every transition of a `qlearning_dataset` dict: float32 [N].
 
     reward_fn: see the module doc (or a RewardModel / PT wrapper, adapted by `as_reward_fn`).
-    dones: PT's dones_float (computed from qdata when omitted). chunk_size: windows per call
-    (memory ~ chunk_size * seq_len * activations of the model).
+    dones: PT's dones_float (computed from qdata when omitted). chunk_size: the most windows per
+    call (memory ~ chunk_size * seq_len * activations of the model); on the device it is halved
+    until the program fits `RELABEL_MEMORY_SHARE` of the free memory (`planned_chunk`).
     """
     observations, actions, positions = _relabel_inputs(qdata, seq_len, label_mode, dones, use_diff)
     n = observations.shape[0]
     if n == 0:
         return np.zeros(0, np.float32)
     reward_fn = as_reward_fn(reward_fn)
-    starts = range(0, n, chunk_size)
-    starts = progress_bar(starts, progress=progress, desc="relabel", unit="chunk")
-
     if not getattr(reward_fn, "jittable", True):
+        starts = progress_bar(range(0, n, chunk_size), progress=progress, desc="relabel", unit="chunk")
         out = [_host_chunk(reward_fn, observations, actions, positions, s, chunk_size, seq_len,
                            label_mode, use_diff) for s in starts]
         return np.concatenate(out).astype(np.float32)
@@ -253,8 +314,11 @@ def relabel(qdata: Mapping[str, np.ndarray], reward_fn, seq_len: int = 25, label
         reward_fn = jax.tree_util.Partial(reward_fn)  # a pytree: the function is static, params traced
     obs_d, act_d = jnp.asarray(observations), jnp.asarray(actions)
     pos_d = jnp.asarray(positions.astype(np.int32))
-    out = [_device_chunk(reward_fn, obs_d, act_d, pos_d, jnp.int32(s), chunk_size=chunk_size,
-                         seq_len=seq_len, label_mode=label_mode, use_diff=use_diff) for s in starts]
+    args = (reward_fn, obs_d, act_d, pos_d, jnp.int32(0))
+    chunk, program = planned_chunk(_device_chunk, args, dict(seq_len=seq_len, label_mode=label_mode,
+                                                             use_diff=use_diff), chunk_size, obs_d.devices())
+    starts = progress_bar(range(0, n, chunk), progress=progress, desc="relabel", unit="chunk")
+    out = [program(reward_fn, obs_d, act_d, pos_d, jnp.int32(s)) for s in starts]
     return np.asarray(jnp.concatenate(out)[:n], np.float32)
 
 
@@ -292,10 +356,11 @@ def relabel_runs(qdata: Mapping[str, np.ndarray], models: Sequence, seq_len: int
     params = par.shard_runs(params, mesh)
     obs_d, act_d, pos_d = par.replicate((observations, actions, positions.astype(np.int32)), mesh)
     apply_fn = _reward_model_apply(first.config, int(first.obs_dim), int(first.act_dim))
-    starts = range(0, n, chunk_size)
-    starts = progress_bar(starts, progress=progress, desc=f"relabel x{n_real}", unit="chunk")
-    out = [_device_chunk_runs(apply_fn, params, obs_d, act_d, pos_d, jnp.int32(s), chunk_size=chunk_size,
-                              seq_len=seq_len, label_mode=label_mode, use_diff=use_diff) for s in starts]
+    static = dict(seq_len=seq_len, label_mode=label_mode, use_diff=use_diff)
+    chunk, program = planned_chunk(_device_chunk_runs, (apply_fn, params, obs_d, act_d, pos_d, jnp.int32(0)),
+                                   static, chunk_size, list(mesh.devices.flat))
+    starts = progress_bar(range(0, n, chunk), progress=progress, desc=f"relabel x{n_real}", unit="chunk")
+    out = [program(params, obs_d, act_d, pos_d, jnp.int32(s)) for s in starts]
     return np.asarray(par.unpad(jnp.concatenate(out, axis=1), n_real)[:, :n], np.float32)
 
 

@@ -93,7 +93,7 @@ class Table1Config:
     # relabelling (pt_contract.md §4.3): the paper's window of T = 100 past transitions, the length
     # the sequence models were trained on (PT's code default is 25: --seq_len 25)
     seq_len: int = setting(100)
-    relabel_batch_size: int = 4096        # windows per relabel call and model (memory knob only)
+    relabel_batch_size: int = 4096        # most windows per relabel call and model (halved to fit memory)
     # IQL
     iql_updates: int = setting(1_000_000)
     iql_batch_size: int = setting(256)
