@@ -215,17 +215,24 @@ def test_committed_bundles_are_their_presets_sac_runs():
                 per_chunk = loco.sac.steps_per_chunk * loco.sac.n_envs
                 assert steps == [per_chunk * (i + 1) for i in range(len(steps))]
             found.append((name, task))
-    assert {("tiny", "hopper"), ("tiny", "walker2d"), ("paper", "hopper")} <= set(found)
+    assert {("tiny", "hopper"), ("tiny", "walker2d"), ("paper", "hopper"), ("paper", "walker2d")} <= set(found)
 
 
-def test_paper_hoppers_medium_policy_sits_at_d4rls_medium_level():
-    """The committed paper/hopper bundle's medium checkpoint acts (sampled actions) within 5
-    normalised points of D4RL's medium level, and its expert is better than medium."""
+@pytest.mark.parametrize("task", ["hopper", "walker2d"])
+def test_paper_medium_policy_sits_at_d4rls_medium_level(task):
+    """The committed paper bundle's medium checkpoint acts (sampled actions) within 5 normalised
+    points of D4RL's medium level, on its short evaluation and, where the pick was refined, on
+    its 100 episodes; its expert is better than medium."""
     from prefmmt_jax.generate import d4rl_reference
-    bundle = behaviour.load_bundle("hopper", behaviour.preset_bundle_folder("paper"))
+    bundle = behaviour.load_bundle(task, behaviour.preset_bundle_folder("paper"))
     ck = {c["index"]: c for c in bundle.meta["checkpoints"]}
-    medium = d4rl_reference.normalise("hopper", ck[bundle.medium_index]["sampled_return"])
-    assert abs(medium - d4rl_reference.medium_level("hopper")) < 5.0
+    level = d4rl_reference.medium_level(task)
+    medium = d4rl_reference.normalise(task, ck[bundle.medium_index]["sampled_return"])
+    assert abs(medium - level) < 5.0
+    refined = bundle.meta.get("medium_refinement")
+    if refined is not None:
+        long_run = d4rl_reference.normalise(task, refined["sampled_means"][str(bundle.medium_index)])
+        assert abs(long_run - level) < 5.0
     assert ck[bundle.expert_index]["eval_return"] > 1.5 * ck[bundle.medium_index]["eval_return"]
 
 
