@@ -231,7 +231,7 @@ def planned_chunk(jitted, args, static: dict, chunk_size: int, devices,
     leaves, treedef = jax.tree_util.tree_flatten(args)
     signature = tuple((x.shape, str(x.dtype)) if hasattr(x, "shape") else x for x in leaves)
     key = (jitted, treedef, signature, tuple(sorted(static.items())), chunk_size,
-           tuple(str(d) for d in devices))
+           tuple(sorted(str(d) for d in devices)))     # `devices` may be a set (Array.devices())
     plan = _CHUNK_PLANS.get(key)
     if plan is not None and (budget is None or plan[2] is None or plan[2] <= budget):
         return plan[0], plan[1]
