@@ -216,18 +216,22 @@ def test_table1_programs_of_one_task_share_one_compiled_rollout():
     assert compiled() == (made + 2, programs + 2)
 
 
-def test_deferred_evaluation_scores_what_the_inline_one_scores(monkeypatch):
+@pytest.mark.parametrize("curve_episodes", [None, 2])
+def test_deferred_evaluation_scores_what_the_inline_one_scores(monkeypatch, curve_episodes):
     """MJX tasks evaluate after training: every point's actor is kept and the points are rolled out
-    together, in calls of at most MAX_DEFERRED_LANES lanes (here 2 points a call, the last call
-    filled up). The histories, details and logged rows are the inline evaluation's."""
+    together, in calls of at most MAX_DEFERRED_LANES lanes (the last call filled up). The histories,
+    details and logged rows are the inline evaluation's. With ``curve_episodes`` the curve's points
+    roll out that many episodes a run, and the last point the episodes it rolls out without it
+    (deferred: in groups of ``curve_episodes``, of the same reset keys)."""
     import types
 
     import jax
     import jax.numpy as jnp
     from test_sac import PointMass
 
-    from prefmmt_jax.envs import registry
+    from prefmmt_jax.envs import evaluation, registry
     from prefmmt_jax.rl.networks import NormalTanhPolicy
+    from prefmmt_jax.table1 import config as tcfg
     from prefmmt_jax.table1 import stages
 
     registry.register("pointmass-deferred", lambda: PointMass(), overwrite=True)
@@ -235,13 +239,14 @@ def test_deferred_evaluation_scores_what_the_inline_one_scores(monkeypatch):
     params = jax.vmap(lambda k: actor.init(k, np.zeros((1, 3), np.float32))["params"])(
         jax.random.split(jax.random.PRNGKey(0), 3))
     start = types.SimpleNamespace(actor=types.SimpleNamespace(params=params))
+    moved = lambda p, n: jax.tree_util.tree_map(lambda x: x * 1.3 + 0.05 * n, p)
 
     def update(st, n):        # moves the policy, so that every point scores differently
-        moved = jax.tree_util.tree_map(lambda x: x * 1.3 + 0.05 * n, st.actor.params)
-        return types.SimpleNamespace(actor=types.SimpleNamespace(params=moved)), {"actor_loss": jnp.zeros(3)}
+        return types.SimpleNamespace(actor=types.SimpleNamespace(params=moved(st.actor.params, n))), \
+            {"actor_loss": jnp.zeros(3)}
 
-    cfg = types.SimpleNamespace(eval_schedule=lambda name: types.SimpleNamespace(every=2, episodes=4),
-                                iql_chunk=1, eval_max_steps=None)
+    schedule = tcfg.EvalSchedule(every=2, episodes=4, curve_episodes=curve_episodes)
+    cfg = types.SimpleNamespace(eval_schedule=lambda name: schedule, iql_chunk=1, eval_max_steps=None)
     data = types.SimpleNamespace(spec=types.SimpleNamespace(name="pointmass-deferred"),
                                  reference_source="d4rl", reference_path=None)
     calls = {}
@@ -257,9 +262,10 @@ def test_deferred_evaluation_scores_what_the_inline_one_scores(monkeypatch):
             def _score(self, returns, success):
                 return float(np.mean(returns))
 
-            def __call__(self, params, keys):
+            def rollout(self, params, keys, episode_keys=False):
+                assert episode_keys == deferred          # deferred groups name their reset keys
                 calls.setdefault(deferred, []).append(int(keys.shape[0]))
-                return super().__call__(params, keys)
+                return super().rollout(params, keys, episode_keys)
 
         monkeypatch.setattr(stages, "RunEvaluator", ReturnsEvaluator)
         rows = []
@@ -272,11 +278,60 @@ def test_deferred_evaluation_scores_what_the_inline_one_scores(monkeypatch):
     (deferred_h, deferred_x, _, seconds), deferred_rows = run(True)
     assert [s for s, _ in inline_h[0]] == [2, 4, 6, 7]
     assert len({score for h in inline_h for _, score in h}) == 12
-    assert calls[False] == [3, 3, 3, 3] and calls[True] == [6, 6]
+    if curve_episodes is None:   # 2 points of 3 runs x 4 episodes a call
+        assert calls[False] == [3, 3, 3, 3] and calls[True] == [6, 6]
+    else:   # 3 curve points + 2 final groups of 3 runs x 2 episodes: 5 groups in 2 calls of 3
+        assert calls[False] == [3, 3, 3, 3] and calls[True] == [9, 9]
     np.testing.assert_allclose(np.array(deferred_h), np.array(inline_h), rtol=1e-6)
     assert [[sorted(d) for d in run_x] for run_x in deferred_x] == [[sorted(d) for d in run_x] for run_x in inline_x]
     assert [(r["method"], r["step"]) for r in deferred_rows] == [(r["method"], r["step"]) for r in inline_rows]
     assert seconds["eval"] > 0
+
+    # what each point rolled out: the curve's points their curve episodes, the final all of `episodes`
+    env = evaluation._cached_env("pointmass-deferred", {})
+    keys = stages._run_keys((0, 1, 2), stages._EVAL_TAG)
+    at = lambda step: jax.vmap(lambda k: jax.random.fold_in(k, step))(keys)
+    policy = stages.evaluation_policy(actor)
+    curve_n = curve_episodes or 4
+    def at_step(step):        # iql_chunk 1: one update call of n = 1 a step
+        p = params
+        for _ in range(step):
+            p = moved(p, 1)
+        return p
+
+    p2 = at_step(2)
+    direct = jax.vmap(evaluation.mjx_rollout_fn(env, policy, curve_n, env.episode_length))
+    np.testing.assert_allclose([h[0][1] for h in inline_h], np.asarray(direct(p2, at(2))[0]).mean(axis=1), rtol=1e-5)
+    all4 = jax.vmap(evaluation.mjx_rollout_fn(env, policy, 4, env.episode_length))
+    final = np.asarray(all4(at_step(7), at(7))[0])       # the cell: the same episodes either way
+    np.testing.assert_allclose([h[-1][1] for h in inline_h], final.mean(axis=1), rtol=1e-5)
+    assert [x[-1]["mean_return"] for x in inline_x] == pytest.approx(final.mean(axis=1).tolist(), rel=1e-5)
+
+
+def test_eval_schedule_curve_episodes_divide_the_final_evaluation():
+    """The curve count must divide the cell's episodes (a deferred final evaluation is groups of it);
+    it is not in the fingerprint (the cell's episodes are the same whatever it is), so records made
+    before it keep their settings id, and the records say it."""
+    from prefmmt_jax.errors import PrefMMTInputError
+    from prefmmt_jax.table1 import config as tcfg
+
+    assert tcfg.EvalSchedule(100, 10).fingerprint() == {"every": 100, "episodes": 10}
+    assert tcfg.EvalSchedule(100, 100, 25).fingerprint() == {"every": 100, "episodes": 100}
+    with pytest.raises(PrefMMTInputError, match="eval_antmaze.curve_episodes must divide episodes"):
+        tcfg.Table1Config(eval_antmaze=tcfg.EvalSchedule(100_000, 100, curve_episodes=30))
+    with pytest.raises(PrefMMTInputError, match="eval_gym"):
+        tcfg.Table1Config(eval_gym=tcfg.EvalSchedule(0, 10))
+    paper = tcfg.preset_config("paper")
+    assert paper.fingerprint("antmaze-medium-play")["eval"] == {"every": 100_000, "episodes": 100}
+    assert paper.curve_episodes() == {t: 25 for t in paper.tasks if t.startswith("antmaze")}
+    back = tcfg.Table1Config.from_dict(paper.to_dict())
+    assert back.eval_antmaze == paper.eval_antmaze and back == paper
+    import types
+
+    from prefmmt_jax.table1 import stages
+    context = lambda task: stages._run_context(paper, types.SimpleNamespace(spec=tcfg.task_spec(task)))
+    assert context("antmaze-medium-play")["curve_episodes"] == 25 and context("antmaze-medium-play")["eval_episodes"] == 100
+    assert "curve_episodes" not in context("button-press")
 
 
 class GoalLine:

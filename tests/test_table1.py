@@ -257,6 +257,9 @@ def test_a_change_of_teacher_reruns_the_preference_methods_and_keeps_the_task_re
     said = []
     current_records(records, cfg, log=said.append)
     assert said == ["[hopper-medium-replay] the table shows the runs on data r1; set aside: 2 on labels l1"]
+    said = []                      # records of other settings are left out, and the table says so
+    assert current_records(records, cfg.replace(iql_updates=cfg.iql_updates + 1), log=said.append) == []
+    assert said == ["[hopper-medium-replay] not shown: 6 runs made under other settings than this table's"]
     # other arrays: every column runs again
     build.update(data="d3", raw="r3")
     lines = []
@@ -615,7 +618,7 @@ def test_config_selection_and_sources(monkeypatch):
     assert quick.tasks == ("hopper-medium-replay", "button-press")
     full = tcfg.preset_config("paper")
     assert full.iql_updates == 1_000_000 and full.reward_epochs == 10_000 and len(full.tasks) == 12
-    assert full.eval_schedule("antmaze-large-play") == tcfg.EvalSchedule(100_000, 100)
+    assert full.eval_schedule("antmaze-large-play") == tcfg.EvalSchedule(100_000, 100, curve_episodes=25)
     assert full.eval_schedule("hopper-medium-replay") == tcfg.EvalSchedule(100_000, 10)
     assert full.iql_settings("antmaze-medium-play") == tcfg.IQLSettings(0.9, 10.0)
 

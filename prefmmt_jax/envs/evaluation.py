@@ -89,15 +89,17 @@ def mjx_rollout_fn(env, policy_fn: PolicyFn, n_episodes: int, n_steps: int) -> C
     return fn
 
 
-def _rollout(env, policy_fn: PolicyFn, n_episodes: int, n_steps: int, label_prefix: str) -> Callable:
+def _rollout(env, policy_fn: PolicyFn, n_episodes: int, n_steps: int, label_prefix: str,
+             episode_keys: bool = False) -> Callable:
     """The un-jitted rollout of ``mjx_rollout_fn`` (jit it once, or vmap it and then jit it: a jit
-    inside a vmap would trace the MJX step a second time)."""
+    inside a vmap would trace the MJX step a second time). With ``episode_keys`` its key argument is
+    the ``[n_episodes]`` reset keys themselves, not one key split into them."""
     label = (f"{label_prefix}{type(env).__name__}:{getattr(policy_fn, '__name__', 'policy')}:"
-             f"{n_episodes}x{n_steps}")
+             f"{n_episodes}x{n_steps}{':episode-keys' if episode_keys else ''}")
 
     def rollout(params, key):
         TRACE_COUNTS[label] += 1          # Python side effect: runs only while tracing
-        state = jax.vmap(env.reset)(jax.random.split(key, n_episodes))
+        state = jax.vmap(env.reset)(key if episode_keys else jax.random.split(key, n_episodes))
         has_success = "success" in state.metrics
         tracked = FINAL_METRICS if "goal_distance" in state.metrics else ()
         zeros = jnp.zeros((n_episodes,), jnp.float32)
@@ -127,14 +129,17 @@ def _rollout(env, policy_fn: PolicyFn, n_episodes: int, n_steps: int, label_pref
     return rollout
 
 
-def mjx_runs_rollout_fn(env, policy_fn: PolicyFn, n_episodes: int, n_steps: int) -> Callable:
+def mjx_runs_rollout_fn(env, policy_fn: PolicyFn, n_episodes: int, n_steps: int,
+                        episode_keys: bool = False) -> Callable:
     """``mjx_rollout_fn`` vmapped over a leading run axis of ``(params, key)``, jitted (cached the
-    same way, so every caller with the same policy function shares its compiled programs)."""
-    cache_key = ("runs", id(env), policy_fn, int(n_episodes), int(n_steps))
+    same way, so every caller with the same policy function shares its compiled programs). With
+    ``episode_keys`` a run's key is its ``[n_episodes]`` reset keys (an evaluation of many
+    episodes can then be rolled out in groups, each group's episodes those of the whole)."""
+    cache_key = ("runs", id(env), policy_fn, int(n_episodes), int(n_steps), bool(episode_keys))
     hit = _ROLLOUT_CACHE.get(cache_key)
     if hit is not None and hit[0] is env:
         return hit[1]
-    fn = jax.jit(jax.vmap(_rollout(env, policy_fn, n_episodes, n_steps, "runs:")))
+    fn = jax.jit(jax.vmap(_rollout(env, policy_fn, n_episodes, n_steps, "runs:", episode_keys)))
     _ROLLOUT_CACHE[cache_key] = (env, fn)
     return fn
 

@@ -212,7 +212,8 @@ def run(args) -> int:
     from prefmmt_jax.tracking import RunTracker
     banner = {"preset": cfg.preset, "seeds": list(cfg.seeds), "iql_updates": cfg.iql_updates,
               "reward_epochs": cfg.reward_epochs, "model_preset": cfg.model_preset, "num_query": cfg.num_query,
-              "eval_episodes": {t: cfg.eval_schedule(t).episodes for t in cfg.tasks}}
+              "eval_episodes": {t: cfg.eval_schedule(t).episodes for t in cfg.tasks},
+              "curve_episodes": cfg.curve_episodes()}
     if not (args.rewards_only or args.no_outputs):
         log("\n".join(["#" * 100, table_title(banner), *banner_lines(banner), "#" * 100]))
     t0 = time.time()

@@ -58,7 +58,26 @@ def task_spec(name: str) -> Task:
 @dataclass(frozen=True)
 class EvalSchedule:
     every: int          # evaluate every this many IQL/CPL updates (and once at the end)
-    episodes: int
+    episodes: int       # episodes of the final evaluation: the cell
+    # episodes at the curve's other points (None: ``episodes``). They only draw the curve, so fewer
+    # cost less where a rollout's time grows with its lanes (AntMaze). Must divide ``episodes``: a
+    # deferred evaluation rolls out the final one as groups of this size (one compiled shape)
+    curve_episodes: int | None = None
+
+    def fingerprint(self) -> dict:
+        """What a record's cell depends on: the curve count is not in it, because the final
+        evaluation rolls out the same episodes whatever it is (records say it: extra.curve_episodes)."""
+        return {"every": self.every, "episodes": self.episodes}
+
+    def check(self, field: str) -> None:
+        if self.every < 1 or self.episodes < 1:
+            raise PrefMMTInputError(f"{field}: every and episodes must be >= 1, got {self.every}, {self.episodes}",
+                                    field=field, expected="positive integers")
+        c = self.curve_episodes
+        if c is not None and (c < 1 or self.episodes % c):
+            raise PrefMMTInputError(f"{field}.curve_episodes must divide episodes ({self.episodes}), got {c}",
+                                    field=f"{field}.curve_episodes",
+                                    expected=f"a divisor of {self.episodes}, or None")
 
 
 @dataclass(frozen=True)
@@ -111,9 +130,11 @@ class Table1Config:
     cpl_hidden: tuple[int, ...] = setting((512, 512))
     cpl_warmup: int = setting(10_000)
     # evaluation (pt_contract.md §6.3: 10 / 100 episodes). A cell is the FINAL evaluation; PT's
-    # every-5k schedule only adds curve points (200 rollouts of 1000 steps per run), so every 100k
+    # every-5k schedule only adds curve points (200 rollouts of 1000 steps per run), so every 100k.
+    # AntMaze's other points roll out 25 episodes: its rollout's time grows with the lanes (500 lanes
+    # 47 ms a step, 2,500 lanes 121 ms; H100, BENCHMARKS.md), and the curve needs no more
     eval_gym: EvalSchedule = EvalSchedule(100_000, 10)
-    eval_antmaze: EvalSchedule = EvalSchedule(100_000, 100)
+    eval_antmaze: EvalSchedule = EvalSchedule(100_000, 100, curve_episodes=25)
     eval_metaworld: EvalSchedule = EvalSchedule(100_000, 10)
     eval_max_steps: int | None = setting(None)   # cap on episode length (tests only; None = the env's)
     # data sources
@@ -153,6 +174,8 @@ class Table1Config:
             if getattr(self, knob) not in allowed:
                 raise PrefMMTInputError(f"{knob} must be one of {allowed}, got {getattr(self, knob)!r}",
                                         field=knob, expected=" | ".join(allowed))
+        for name in ("eval_gym", "eval_antmaze", "eval_metaworld"):
+            getattr(self, name).check(name)
         for name in ("num_query", "seq_len", "reward_epochs", "iql_updates",
                      "iql_batch_size", "iql_chunk", "cpl_updates", "reward_batch_size"):
             if getattr(self, name) < 1:
@@ -166,6 +189,11 @@ class Table1Config:
 
     def eval_schedule(self, task: str) -> EvalSchedule:
         return getattr(self, f"eval_{task_spec(task).domain}")
+
+    def curve_episodes(self) -> dict[str, int]:
+        """{task: episodes at the curve's other points} of the tasks where they are not the cell's."""
+        return {t: self.eval_schedule(t).curve_episodes for t in self.tasks
+                if self.eval_schedule(t).curve_episodes is not None}
 
     def iql_settings(self, task: str) -> IQLSettings:
         return IQL_BY_DOMAIN[task_spec(task).domain]
@@ -226,7 +254,7 @@ class Table1Config:
         """What a finished record of ``task`` depends on (a record made under other settings is
         stale): the RECORD settings, the task's evaluation schedule and its data source."""
         fp = self.settings(RECORD)
-        fp["eval"] = dataclasses.asdict(self.eval_schedule(task))
+        fp["eval"] = self.eval_schedule(task).fingerprint()
         fp["source"] = self.source_for(task)
         return fp
 

@@ -193,7 +193,18 @@ def of_latest_data(records) -> tuple[list[ResultRecord], dict[str, dict]]:
 def current_records(records, cfg, log=print) -> list[ResultRecord]:
     """The records a table of ``cfg`` (a `Table1Config`) shows: its settings, one dataset per task (its latest build);
     says what was set aside."""
-    kept, set_aside = of_latest_data(of_settings(records, cfg.preset, cfg.fingerprint))
+    records = list(records)
+    matching = of_settings(records, cfg.preset, cfg.fingerprint)
+    other: dict[str, int] = {}
+    for r in records:
+        if r.preset == cfg.preset:
+            other[r.task] = other.get(r.task, 0) + 1
+    for r in matching:
+        other[r.task] -= 1
+    for task, n in other.items():
+        if n:
+            log(f"[{task}] not shown: {n} runs made under other settings than this table's")
+    kept, set_aside = of_latest_data(matching)
     for task, info in set_aside.items():
         other = ", ".join(f"{n} on {str(h)[:12]}" for h, n in info["other"].items())
         log(f"[{task}] the table shows the runs on data {str(info['data_hash'])[:12]}; set aside: {other}")

@@ -172,7 +172,9 @@ def banner_lines(meta: dict | None) -> list[str]:
     lines = [PRESET_NOTES.get(meta.get("preset"), f"Preset {meta.get('preset')}.")]
     seeds = meta.get("seeds") or []
     eps = meta.get("eval_episodes") or {}
-    eps_text = ", ".join(f"{t}: {n}" for t, n in eps.items())
+    curve = meta.get("curve_episodes") or {}
+    eps_text = ", ".join(f"{t}: {n}" + (f" ({curve[t]} at the curve's other points)" if t in curve else "")
+                         for t, n in eps.items())
     lines.append(f"Seeds: {', '.join(map(str, seeds))} ({len(seeds)}); evaluation episodes per evaluation: "
                  f"{eps_text or '–'}; IQL updates: {meta.get('iql_updates')}; reward-model epochs: "
                  f"{meta.get('reward_epochs')} ({meta.get('model_preset')} models); queries: {meta.get('num_query')}.")

@@ -322,7 +322,7 @@ class RunEvaluator:
         self.max_steps = cfg.eval_max_steps
         self.source = data.reference_source
         self.reference_path = data.reference_path
-        self._vmapped = None
+        self._vmapped = {}
         self._maze = None
         self._batch = None
         # MJX rollouts are latency-bound (an AntMaze step takes about 0.2 s at 64 lanes and at 1024):
@@ -338,34 +338,38 @@ class RunEvaluator:
                                                                 self.reference_path)))
 
     def __call__(self, params_stacked, keys) -> tuple[list[float], list[dict]]:
-        """Scores of the first ``len(keys)`` runs of ``params_stacked`` (which may carry padding runs
-        and be sharded over the run axis: MJX rollouts then run sharded, like the learners)."""
+        """Scores and details of the first ``len(keys)`` runs of ``params_stacked``."""
+        return self.summarise(self.rollout(params_stacked, keys))
+
+    def rollout(self, params_stacked, keys, episode_keys: bool = False) -> dict:
+        """The ``n_episodes`` episodes of each of the first ``len(keys)`` runs of ``params_stacked``
+        (which may carry padding runs and be sharded over the run axis: MJX rollouts then run
+        sharded, like the learners), as numpy arrays [runs, episodes]: "returns", "lengths",
+        "success" (None where the task has none) and "final" (where the episodes ended, by
+        ``evaluation.FINAL_METRICS``; {} without a goal). A run's key is split into its episodes'
+        reset keys, or with ``episode_keys`` (MJX) is those keys, ``[runs, n_episodes]``."""
         n_runs = int(keys.shape[0])
         if self.kind == "mjx":
-            if self._vmapped is None:
+            if episode_keys not in self._vmapped:
                 from prefmmt_jax.envs import evaluation
                 env = evaluation._cached_env(evaluation.canonical_task(self.task), {})
                 self._maze = getattr(env, "maze", None)
-                self._vmapped = evaluation.mjx_runs_rollout_fn(env, self.policy_fn, self.n_episodes,
-                                                               int(self.max_steps or env.episode_length))
+                self._vmapped[episode_keys] = evaluation.mjx_runs_rollout_fn(
+                    env, self.policy_fn, self.n_episodes, int(self.max_steps or env.episode_length), episode_keys)
             mesh = par.run_mesh()
             bucket = math.lcm(EVAL_RUN_BUCKET, par.mesh_size(mesh))
             params_p, _ = par.pad_runs(par.unpad(params_stacked, n_runs), bucket)
             keys_p, _ = par.pad_runs(keys, bucket)
             params_p, keys_p = par.shard_runs((params_p, keys_p), mesh)
             returns, lengths, success, _, final = jax.device_get(
-                par.unpad(self._vmapped(params_p, keys_p), n_runs))
-            scores, extras = [], []
-            for r in range(n_runs):
-                succ = None if success is None else np.asarray(success[r], np.float64)
-                scores.append(self._score(np.asarray(returns[r], np.float64), succ))
-                extras.append({"mean_return": float(np.mean(returns[r])),
-                               "mean_length": float(np.mean(lengths[r])),
-                               "success_rate": None if succ is None else float(np.mean(succ)),
-                               **ending_summary(self._maze, {k: v[r] for k, v in final.items()}, succ)})
-            return scores, extras
+                par.unpad(self._vmapped[episode_keys](params_p, keys_p), n_runs))
+            return {"returns": np.asarray(returns, np.float64), "lengths": np.asarray(lengths, np.float64),
+                    "success": None if success is None else np.asarray(success, np.float64),
+                    "final": {k: np.asarray(v) for k, v in (final or {}).items()}}
         # MetaWorld: one batch of n_runs x n_episodes CPU envs, one vmapped policy call per step
         from prefmmt_jax.envs.metaworld import MetaWorldBatch
+        if episode_keys:
+            raise ValueError("MetaWorld evaluations seed their batch from one key; no episode keys")
         params_stacked = par.unpad(params_stacked, n_runs)
         n_env = n_runs * self.n_episodes
         if self._batch is None or self._batch.n_envs != n_env:
@@ -381,12 +385,24 @@ class RunEvaluator:
 
         seed = int(jax.random.randint(keys[0], (), 0, 2 ** 31 - 1))
         out = self._batch.rollout(act, seed=seed, max_steps=self.max_steps)
-        returns = out.returns.reshape(n_runs, n_ep)
-        success = out.success.reshape(n_runs, n_ep)
-        lengths = out.lengths.reshape(n_runs, n_ep)
-        scores = [100.0 * float(np.mean(success[r])) for r in range(n_runs)]
-        extras = [{"mean_return": float(np.mean(returns[r])), "mean_length": float(np.mean(lengths[r])),
-                   "success_rate": float(np.mean(success[r]))} for r in range(n_runs)]
+        return {"returns": np.asarray(out.returns, np.float64).reshape(n_runs, n_ep),
+                "lengths": np.asarray(out.lengths, np.float64).reshape(n_runs, n_ep),
+                "success": np.asarray(out.success, np.float64).reshape(n_runs, n_ep), "final": {}}
+
+    def summarise(self, episodes: dict) -> tuple[list[float], list[dict]]:
+        """Per run of ``rollout``'s arrays (any number of episodes a run): its score and details."""
+        success = episodes["success"]
+        scores, extras = [], []
+        for r in range(episodes["returns"].shape[0]):
+            succ = None if success is None else success[r]
+            if self.kind == "metaworld":
+                scores.append(100.0 * float(np.mean(succ)))
+            else:
+                scores.append(self._score(episodes["returns"][r], succ))
+            extras.append({"mean_return": float(np.mean(episodes["returns"][r])),
+                           "mean_length": float(np.mean(episodes["lengths"][r])),
+                           "success_rate": None if succ is None else float(np.mean(succ)),
+                           **ending_summary(self._maze, {k: v[r] for k, v in episodes["final"].items()}, succ)})
         return scores, extras
 
     def close(self):
@@ -399,7 +415,10 @@ def _run_context(cfg: Table1Config, data: TaskData) -> dict:
     """What every record carries besides its fingerprint and provenance: the seeds of the sweep, the
     evaluation episodes and, for normalised scores, the (random, expert) returns they were normalised
     with, so that the tables can name them from the records alone."""
-    out = {"sweep_seeds": list(cfg.seeds), "eval_episodes": cfg.eval_schedule(data.spec.name).episodes}
+    schedule = cfg.eval_schedule(data.spec.name)
+    out = {"sweep_seeds": list(cfg.seeds), "eval_episodes": schedule.episodes}
+    if schedule.curve_episodes is not None:
+        out["curve_episodes"] = schedule.curve_episodes
     if data.spec.domain == "gym":
         from prefmmt_jax.envs import reference_scores
         lo, hi = reference_scores.reference_returns(data.spec.name, data.reference_source, data.reference_path)
@@ -463,11 +482,15 @@ def _train_and_evaluate(cfg: Table1Config, data: TaskData, actor, update, states
     """Run `update(states, n)` in chunks up to `total` updates, evaluating every run's deterministic
     policy at the task's evaluation points. Returns per-run histories [(step, score)], per-run
     evaluation details, the metrics of the last chunk (still padded) and the wall-clock seconds
-    {"train", "eval"} of the program (compiles included)."""
+    {"train", "eval"} of the program (compiles included). The last point rolls out the schedule's
+    ``episodes`` a run, the others its ``curve_episodes`` (where set)."""
     from prefmmt_jax.rl.iql import drive_chunks
 
     schedule = cfg.eval_schedule(data.spec.name)
-    evaluator = RunEvaluator(cfg, data, evaluation_policy(actor), schedule.episodes)
+    curve_n = schedule.curve_episodes or schedule.episodes
+    policy = evaluation_policy(actor)
+    final_evaluator = RunEvaluator(cfg, data, policy, schedule.episodes)
+    curve_evaluator = final_evaluator if curve_n == schedule.episodes else RunEvaluator(cfg, data, policy, curve_n)
     eval_keys = _run_keys(seeds, _EVAL_TAG)
     histories = [[] for _ in range(n_real)]
     extras = [[] for _ in range(n_real)]
@@ -484,19 +507,22 @@ def _train_and_evaluate(cfg: Table1Config, data: TaskData, actor, update, states
                              score=scores[r], **ext[r]))
 
     def evaluate(states, stop):
+        evaluator = final_evaluator if stop >= total else curve_evaluator
         scores, ext = evaluator(states.actor.params, point_keys(stop))   # padded + sharded params
         if not np.all(np.isfinite(np.asarray(scores[:n_real], np.float64))):
             return scores                                    # the driver raises; nothing is kept
         keep(stop, scores, ext)
         return scores
 
-    if not getattr(evaluator, "deferred", False):
+    if not getattr(curve_evaluator, "deferred", False):
         states, _, metrics = drive_chunks(update, states, total, None, evaluate, cfg.iql_chunk, progress_on(),
                                           desc, eval_at=points, n_runs=n_real, seconds=seconds)
     else:
-        # The same policies and keys as above, evaluated after training: the actor of every point is
-        # kept (a copy: the update may donate its buffers), then rolled out in as few calls as fit
+        # The same policies and episodes as above, evaluated after training: the actor of every point
+        # is kept (a copy: the update may donate its buffers), then rolled out in as few calls as fit
         # MAX_DEFERRED_LANES, so an evaluation costs the latency of one rollout, not one per point.
+        # Every call rolls out curve_n episodes a run (one compiled shape): the last point's
+        # `episodes` (the same reset keys as inline) as episodes // curve_n groups.
         kept, done = [], [0]
 
         def update_and_keep(st, n):
@@ -507,33 +533,67 @@ def _train_and_evaluate(cfg: Table1Config, data: TaskData, actor, update, states
                                                              st.actor.params)))
             return st, metrics
 
+        def episode_keys(stop):          # [parts, n_real, curve_n] reset keys of a point
+            n = schedule.episodes if stop >= total else curve_n
+            keys = jax.vmap(lambda k: jax.random.split(k, n))(point_keys(stop))
+            return jnp.stack(jnp.split(keys, n // curve_n, axis=1))
+
         states, _, metrics = drive_chunks(update_and_keep, states, total, None, None, cfg.iql_chunk,
                                           progress_on(), desc, eval_at=points, n_runs=n_real, seconds=seconds)
         t0 = time.perf_counter()
-        _evaluate_kept(evaluator, kept, n_real, schedule.episodes, point_keys, keep, desc)
+        _evaluate_kept(curve_evaluator, kept, n_real, curve_n, episode_keys, keep, desc)
         seconds["eval"] += time.perf_counter() - t0
-    evaluator.close()
+    final_evaluator.close()
+    curve_evaluator.close()
     return histories, extras, metrics, {k: round(v, 2) for k, v in seconds.items()}
 
 
-def _evaluate_kept(evaluator, kept, n_real: int, episodes: int, point_keys, keep, desc: str) -> None:
-    """Roll out the kept ``(step, actor params of the n_real runs)`` of every evaluation point in
-    groups of equal size that fit ``MAX_DEFERRED_LANES`` (the last one filled up: one shape, one
-    compile), and hand each point's scores to ``keep(step, scores, details)`` in order."""
+def _episode_rows(episodes: dict, rows: slice) -> dict:
+    """The runs ``rows`` of `RunEvaluator.rollout`'s arrays."""
+    return {"returns": episodes["returns"][rows], "lengths": episodes["lengths"][rows],
+            "success": None if episodes["success"] is None else episodes["success"][rows],
+            "final": {k: v[rows] for k, v in episodes["final"].items()}}
+
+
+def _join_episodes(groups: list) -> dict:
+    """Groups of the same runs' episodes (`_episode_rows`) as one, along the episode axis."""
+    if len(groups) == 1:
+        return groups[0]
+    cat = lambda xs: np.concatenate(xs, axis=1)
+    return {"returns": cat([g["returns"] for g in groups]), "lengths": cat([g["lengths"] for g in groups]),
+            "success": None if groups[0]["success"] is None else cat([g["success"] for g in groups]),
+            "final": {k: cat([g["final"][k] for g in groups]) for k in groups[0]["final"]}}
+
+
+def _evaluate_kept(evaluator, kept, n_real: int, episodes: int, episode_keys, keep, desc: str) -> None:
+    """Roll out the kept ``(step, actor params of the n_real runs)`` of every evaluation point, a
+    point as the groups of ``episodes`` episodes a run of its reset keys ``episode_keys(step)``
+    ([groups, n_real, episodes]), in calls of equal size that fit ``MAX_DEFERRED_LANES`` (the last
+    one filled up: one shape, one compile), and hand each point's scores to ``keep(step, scores,
+    details)`` in order."""
+    keys = [episode_keys(stop) for stop, _ in kept]
+    slots = [(i, part) for i in range(len(kept)) for part in range(keys[i].shape[0])]
     per_call = max(1, MAX_DEFERRED_LANES // max(1, n_real * episodes))
-    n_calls = -(-len(kept) // per_call)
-    per_call = -(-len(kept) // n_calls)
+    n_calls = -(-len(slots) // per_call)
+    per_call = -(-len(slots) // n_calls)
+    rolled: dict[int, list] = {}
+    next_point = 0
     with progress_bar(total=len(kept), progress=progress_on(), desc=f"{desc} evaluation", unit="point") as bar:
-        for first in range(0, len(kept), per_call):
-            group = kept[first:first + per_call]
+        for first in range(0, len(slots), per_call):
+            group = slots[first:first + per_call]
             filled = group + [group[-1]] * (per_call - len(group))
-            params = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *[p for _, p in filled])
-            scores, ext = evaluator(params, jnp.concatenate([point_keys(stop) for stop, _ in filled]))
-            for g, (stop, _) in enumerate(group):
-                rows = slice(g * n_real, (g + 1) * n_real)
-                check_finite_scores(np.asarray(scores[rows], np.float64), desc, stop)
-                keep(stop, scores[rows], ext[rows])
-            bar.update(len(group))
+            params = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *[kept[i][1] for i, _ in filled])
+            out = evaluator.rollout(params, jnp.concatenate([keys[i][part] for i, part in filled]),
+                                    episode_keys=True)
+            for g, (i, _) in enumerate(group):
+                rolled.setdefault(i, []).append(_episode_rows(out, slice(g * n_real, (g + 1) * n_real)))
+            while next_point < len(kept) and len(rolled.get(next_point, ())) == keys[next_point].shape[0]:
+                stop = kept[next_point][0]
+                scores, ext = evaluator.summarise(_join_episodes(rolled.pop(next_point)))
+                check_finite_scores(np.asarray(scores, np.float64), desc, stop)
+                keep(stop, scores, ext)
+                next_point += 1
+                bar.update(1)
 
 
 # ----------------------------------------------------------------------------- CPL
