@@ -45,7 +45,7 @@ fetch-labels:
 	$(PYTHON) -m prefmmt_jax.labels_fetch --url $(PT_LABELS_URL) --out human_labels/pt
 
 # GPU benchmarks (run on a GPU machine; numbers go to BENCHMARKS.md with card, command and date).
-BENCHES = bench_reward_training bench_iql bench_mjx_envs bench_antmaze bench_sac bench_datasets bench_sharding bench_row_cost bench_concurrent_rewards
+BENCHES = bench_reward_training bench_iql bench_mjx_envs bench_antmaze bench_sac bench_datasets bench_sharding bench_row_cost bench_concurrent_rewards bench_metaworld_eval
 bench:
 	for b in $(BENCHES); do $(PYTHON) experiments/$$b.py || exit 1; done
 

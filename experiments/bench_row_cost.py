@@ -13,7 +13,12 @@ time of the protocol (10,000 epochs x 5 seeds, fused).
 
     python experiments/bench_row_cost.py --models PrefMMT,PT          # GPU, 2000 epochs a fit
     python experiments/bench_row_cost.py --models PrefMMT --fused_only --bfloat16   # bf16 against float32
+    python experiments/bench_row_cost.py --models PrefMMT --fused_only --prng rbg   # dropout masks from XLA's RngBitGenerator
     python experiments/bench_row_cost.py --quick                      # CPU smoke run (tiny models, T 10)
+
+``--prng rbg`` (or ``unsafe_rbg``) also times the fused loop with JAX's ``jax_default_prng_impl`` set to
+it (the dropout masks and batch order then come from another generator, so the numbers differ;
+threefry, JAX's default, is the baseline).
 
 The last line printed is one JSON object with every number.
 """
@@ -94,6 +99,8 @@ def main(argv=None) -> dict:
     p.add_argument("--fused_only", action="store_true",
                    help="time the fused loop only (no host-loop or one-seed baselines): with --bfloat16, "
                         "the float32 fused loop is the baseline")
+    p.add_argument("--prng", choices=("rbg", "unsafe_rbg"), default=None,
+                   help="also time the fused loop with this jax_default_prng_impl (threefry: the baseline)")
     args = p.parse_args(argv)
     preset, query_len = ("tiny", 10) if args.quick else ("paper", 100)
     epochs = 20 if args.quick else args.epochs
@@ -126,6 +133,15 @@ def main(argv=None) -> dict:
             row.update({"s_per_epoch_fused_bf16": bf16[1] / epochs, "bf16_over_float32": bf16[1] / fused[1],
                         "projected_stage_s_bf16": bf16[1] / epochs * args.protocol_epochs})
             line += f"; bfloat16 fused {1e3 * bf16[1] / epochs:.2f} (x{row['bf16_over_float32']:.2f})"
+        if args.prng:
+            default_impl = jax.config.jax_default_prng_impl
+            jax.config.update("jax_default_prng_impl", args.prng)
+            try:
+                other, _ = time_fit(model_cfg, name, train_pairs, held_pairs, seeds, epochs, query_len, True)
+            finally:
+                jax.config.update("jax_default_prng_impl", default_impl)
+            row.update({f"s_per_epoch_fused_{args.prng}": other[1] / epochs, f"{args.prng}_over_threefry": other[1] / fused[1]})
+            line += f"; {args.prng} fused {1e3 * other[1] / epochs:.2f} (x{other[1] / fused[1]:.2f})"
         rows.append(row)
         print(line + f"; {args.protocol_epochs} epochs: {row['projected_stage_s'] / 60:.1f} min", flush=True)
         if not args.fused_only:

@@ -110,3 +110,29 @@ def test_scripted_policy_keeps_metaworlds_gain_warning_out_of_the_logs():
     messages = [str(w.message) for w in caught]
     assert not any("may be too high" in m for m in messages)
     assert "another warning" in messages
+
+
+def test_process_workers_give_the_numbers_of_one_process():
+    """vectorization="processes" steps consecutive lanes in worker processes in lockstep: the
+    episodes (obs, rewards, success, render states), lane shifts and errors are those of "sync"."""
+    actions = np.random.default_rng(2).uniform(-1, 1, (30, 5, 4))
+
+    def play(batch, seed):
+        it = iter(actions)
+        return batch.rollout(lambda obs: next(it), seed=seed, record=True, max_steps=30)
+
+    with MetaWorldBatch("drawer-open", 5, seed=3) as one, \
+            MetaWorldBatch("drawer-open", 5, seed=3, vectorization="processes", workers=2) as split:
+        assert [b - a for a, b in split.vec.chunks] == [2, 3] or [b - a for a, b in split.vec.chunks] == [3, 2]
+        for seed in (7, 8):
+            a, b = play(one, seed), play(split, seed)
+            for f in ("observations", "actions", "rewards", "successes", "returns", "lengths", "success"):
+                assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), f
+            assert all(a.render_states[k].tobytes() == b.render_states[k].tobytes() for k in a.render_states)
+        one.set_first_lane(4)
+        split.set_first_lane(4)
+        np.testing.assert_array_equal(one.reset(seed=1), split.reset(seed=1))
+        with pytest.raises(PrefMMTInputError, match=r"field 'actions'"):
+            split.step(np.zeros((4, 4)))
+    with pytest.raises(PrefMMTInputError, match="workers"):
+        MetaWorldBatch("drawer-open", 2, vectorization="processes", workers=0)

@@ -391,3 +391,39 @@ def test_goal_task_rollouts_keep_where_each_episode_ended():
     out = ending_summary(maze, ends, np.array([0.0, 0.0, 1.0]))      # the third one succeeded
     assert out == {"final_goal_distance_mean": 2.0, "failed_final_cells": {"2,2": 2}}
     assert ending_summary(maze, {}, None) == {}
+
+
+def test_metaworld_evaluation_steps_on_worker_processes_where_there_are_cores(monkeypatch):
+    """With more than two cores a MetaWorld evaluation's batch steps on worker processes (at least
+    MIN_ENVS_PER_WORKER envs each); the scores and details are those of one process."""
+    pytest.importorskip("metaworld")
+    import types
+
+    import jax
+
+    from prefmmt_jax.envs import metaworld
+    from prefmmt_jax.rl.networks import NormalTanhPolicy
+    from prefmmt_jax.table1 import stages
+
+    actor = NormalTanhPolicy(hidden_dims=(8,), action_dim=4, dropout=0.0)
+    params = jax.vmap(lambda k: actor.init(k, np.zeros((1, 39), np.float32))["params"])(
+        jax.random.split(jax.random.PRNGKey(0), 2))
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    cfg = types.SimpleNamespace(eval_max_steps=15)
+    data = types.SimpleNamespace(spec=types.SimpleNamespace(name="drawer-open"), reference_source="d4rl",
+                                 reference_path=None)
+
+    def evaluate(cores):
+        monkeypatch.setattr(metaworld, "available_cores", lambda: cores)
+        evaluator = stages.RunEvaluator(cfg, data, stages.evaluation_policy(actor), 3)
+        try:
+            out = evaluator.rollout(params, keys)
+            return out, evaluator._batch.vectorization, getattr(evaluator._batch.vec, "chunks", None)
+        finally:
+            evaluator.close()
+
+    one, how_one, _ = evaluate(2)
+    spread, how_spread, chunks = evaluate(16)
+    assert (how_one, how_spread) == ("sync", "processes") and len(chunks) == 6 // stages.MIN_ENVS_PER_WORKER
+    for k in ("returns", "lengths", "success"):
+        assert one[k].shape == (2, 3) and one[k].tobytes() == spread[k].tobytes(), k

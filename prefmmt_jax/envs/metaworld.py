@@ -76,6 +76,15 @@ def _gym():
     return gymnasium
 
 
+def available_cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one)."""
+    import os
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:                                      # macOS, Windows
+        return os.cpu_count() or 1
+
+
 def make_metaworld_env(task: str, seed: int = 0, index: int = 0):
     """One goal-visible, randomly reset, seeded MetaWorld v3 env in a 500-step ``TimeLimit``."""
     gym = _gym()
@@ -163,37 +172,145 @@ class BatchRollout:
     render_states: Optional[dict] = None        # {field: [n, T+1, k]} (``render_state`` per step)
 
 
+def _sync_vector(task: str, seed: int, lanes):
+    gym = _gym()
+    makers = [functools.partial(make_metaworld_env, task, seed, lane) for lane in lanes]
+    # We only step whole episodes and reset explicitly, so autoreset never fires.
+    return gym.vector.SyncVectorEnv(makers, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
+
+
+def _chunk_worker(conn, task: str, seed: int, lanes) -> None:
+    """A worker of `_ChunkedVector`: the sub-envs of ``lanes`` in one `SyncVectorEnv`, driven by
+    (command, argument) messages until "close"."""
+    try:
+        import jax        # imported with prefmmt_jax; kept off any accelerator in a worker
+        jax.config.update("jax_platforms", "cpu")
+    except ImportError:
+        pass
+    vec = _sync_vector(task, seed, lanes)
+    try:
+        while True:
+            command, arg = conn.recv()
+            if command == "close":
+                break
+            try:
+                if command == "step":
+                    obs, reward, terminated, truncated, info = vec.step(arg)
+                    out = (obs, reward, terminated, truncated, np.asarray(info["success"], np.float64))
+                elif command == "reset":
+                    out = vec.reset()[0]
+                elif command == "call":
+                    out = vec.call(arg[0], *arg[1])
+                else:                                   # "set_attr"
+                    out = vec.set_attr(arg[0], arg[1])
+                conn.send(("ok", out))
+            except Exception as err:                    # the parent raises it, naming the worker
+                conn.send(("error", f"{type(err).__name__}: {err}"))
+    finally:
+        vec.close()
+        conn.close()
+
+
+class _ChunkedVector:
+    """The sub-envs of a batch split over worker processes, a `SyncVectorEnv` of consecutive lanes in
+    each, stepped in lockstep: the batch's numbers are those of one `SyncVectorEnv` (every sub-env is
+    its own seeded lane), its env steps run on as many cores as workers. What `MetaWorldBatch` needs
+    of a vector env: ``step``, ``reset``, ``call``, ``set_attr``, ``close``."""
+
+    def __init__(self, task: str, seed: int, lanes, workers: int):
+        import multiprocessing
+
+        lanes = list(lanes)
+        bounds = np.linspace(0, len(lanes), workers + 1).round().astype(int)
+        self.chunks = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+        ctx = multiprocessing.get_context("spawn")     # forking a process that runs JAX threads can deadlock
+        self.conns, self.procs = [], []
+        for a, b in self.chunks:
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_chunk_worker, args=(child, task, seed, lanes[a:b]), daemon=True)
+            proc.start()
+            child.close()
+            self.conns.append(parent)
+            self.procs.append(proc)
+
+    def _all(self, messages):
+        for conn, message in zip(self.conns, messages):
+            conn.send(message)
+        out = []
+        for i, conn in enumerate(self.conns):
+            status, value = conn.recv()
+            if status != "ok":
+                raise RuntimeError(f"MetaWorld worker {i} (lanes {self.chunks[i]}): {value}")
+            out.append(value)
+        return out
+
+    def step(self, actions):
+        parts = self._all([("step", actions[a:b]) for a, b in self.chunks])
+        cat = lambda k: np.concatenate([p[k] for p in parts])
+        return cat(0), cat(1), cat(2), cat(3), {"success": cat(4)}
+
+    def reset(self):
+        return np.concatenate(self._all([("reset", None)] * len(self.chunks))), {}
+
+    def call(self, name: str, *args):
+        return tuple(x for part in self._all([("call", (name, args))] * len(self.chunks)) for x in part)
+
+    def set_attr(self, name: str, values) -> None:
+        values = list(values)
+        self._all([("set_attr", (name, values[a:b])) for a, b in self.chunks])
+
+    def close(self) -> None:
+        for conn in self.conns:
+            try:
+                conn.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for proc in self.procs:
+            proc.join(timeout=10)
+            if proc.is_alive():
+                proc.terminate()
+        self.conns, self.procs = [], []
+
+
 class MetaWorldBatch:
     """``n_envs`` MetaWorld episodes stepped together.
 
     ``reset(seed)`` reseeds every sub-env from ``seed`` and returns obs [n, 39];
     ``step(actions [n, 4])`` returns (obs, reward, terminated, truncated, success) arrays.
     ``rollout(policy, seed)`` plays one full 500-step episode per sub-env.
+    ``vectorization``: "sync" (one process), "async" (gymnasium's, a process per sub-env), or
+    "processes" (``workers`` processes of consecutive lanes each, stepped in lockstep; the numbers
+    of "sync").
     """
 
     def __init__(self, task: str, n_envs: int, seed: int = 0, vectorization: str = "sync",
-                 first_lane: int = 0):
+                 first_lane: int = 0, workers: Optional[int] = None):
         gym = _gym()
         if n_envs < 1:
             raise PrefMMTInputError(f"n_envs must be >= 1, got {n_envs}", field="n_envs")
         if first_lane < 0:
             raise PrefMMTInputError(f"first_lane must be >= 0, got {first_lane}", field="first_lane")
-        if vectorization not in ("sync", "async"):
+        if vectorization not in ("sync", "async", "processes"):
             raise PrefMMTInputError(f"unknown vectorization {vectorization!r}", field="vectorization",
-                                    expected="'sync' or 'async'")
+                                    expected="'sync', 'async' or 'processes'")
+        if workers is not None and (isinstance(workers, bool) or int(workers) < 1):
+            raise PrefMMTInputError(f"workers must be >= 1, got {workers!r}", field="workers",
+                                    expected="a positive integer or None (one per core)")
         self.task = canonical_metaworld_task(task)
         self.n_envs = int(n_envs)
         self.seed = int(seed)
         self.first_lane = int(first_lane)
-        makers = [functools.partial(make_metaworld_env, self.task, self.seed, self.first_lane + i)
-                  for i in range(self.n_envs)]
-        # We only step whole episodes and reset explicitly, so autoreset never fires.
-        mode = gym.vector.AutoresetMode.NEXT_STEP
+        lanes = range(self.first_lane, self.first_lane + self.n_envs)
         if vectorization == "sync":
-            self.vec = gym.vector.SyncVectorEnv(makers, autoreset_mode=mode)
+            self.vec = _sync_vector(self.task, self.seed, lanes)
+        elif vectorization == "processes":
+            self.vec = _ChunkedVector(self.task, self.seed, lanes,
+                                      min(self.n_envs, int(workers or available_cores())))
         else:
+            makers = [functools.partial(make_metaworld_env, self.task, self.seed, lane) for lane in lanes]
             # "spawn": forking a process that already runs JAX threads can deadlock.
-            self.vec = gym.vector.AsyncVectorEnv(makers, autoreset_mode=mode, context="spawn")
+            self.vec = gym.vector.AsyncVectorEnv(makers, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP,
+                                                 context="spawn")
         self.vectorization = vectorization
         self.episode_length = EPISODE_LENGTH
         self.observation_size = OBS_DIM

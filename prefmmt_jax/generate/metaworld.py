@@ -34,6 +34,7 @@ from prefmmt_jax import __version__
 from prefmmt_jax import tasks as catalogue
 from prefmmt_jax.data.atomic import atomic_write_bytes
 from prefmmt_jax.data.d4rl import write_d4rl_hdf5
+from prefmmt_jax.envs.metaworld import available_cores
 from prefmmt_jax.errors import PrefMMTInputError
 from prefmmt_jax.generate.metaworld_experts import expert_description, policy_in
 from prefmmt_jax.generate.presets import MetaWorldPreset
@@ -83,14 +84,6 @@ def _episodes_to_rows(rollout, level: float, first_episode: int) -> Dict[str, np
 
 def _level_name(level: float) -> str:
     return {RANDOM_LEVEL: "random", CROSS_TASK_LEVEL: "cross_task"}.get(level, f"noise_{level:g}")
-
-
-def available_cores() -> int:
-    """CPU cores this process may run on (its affinity mask where the OS has one)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:                                      # macOS, Windows
-        return os.cpu_count() or 1
 
 
 def resolve_workers(workers: Optional[int], n_steps: int) -> int:

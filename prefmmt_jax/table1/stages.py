@@ -281,6 +281,7 @@ def oracle_rewards(cfg: Table1Config, data: TaskData) -> np.ndarray:
 # (CPL: its seeds) and with many (IQL: every column) share one compiled rollout on a CPU, where an
 # MJX compile takes a minute; the padded runs repeat the last real one and are dropped.
 EVAL_RUN_BUCKET = 8
+MIN_ENVS_PER_WORKER = 2     # a MetaWorld evaluation's envs a worker process at least (else fewer workers)
 _EVAL_POLICIES: dict = {}
 
 
@@ -367,7 +368,7 @@ class RunEvaluator:
                     "success": None if success is None else np.asarray(success, np.float64),
                     "final": {k: np.asarray(v) for k, v in (final or {}).items()}}
         # MetaWorld: one batch of n_runs x n_episodes CPU envs, one vmapped policy call per step
-        from prefmmt_jax.envs.metaworld import MetaWorldBatch
+        from prefmmt_jax.envs.metaworld import MetaWorldBatch, available_cores
         if episode_keys:
             raise ValueError("MetaWorld evaluations seed their batch from one key; no episode keys")
         params_stacked = par.unpad(params_stacked, n_runs)
@@ -375,7 +376,13 @@ class RunEvaluator:
         if self._batch is None or self._batch.n_envs != n_env:
             if self._batch is not None:
                 self._batch.close()
-            self._batch = MetaWorldBatch(self.task, n_env)
+            # A MetaWorld step costs about 2 ms (sweep-into's IQL column: 485 s for 250k env steps in
+            # one process), so the batch steps on worker processes where there are cores to spare
+            # (the numbers are those of one process; a worker takes seconds to start)
+            cores = available_cores()
+            workers = min(cores, n_env // MIN_ENVS_PER_WORKER) if cores > 2 else 1
+            spread = {"vectorization": "processes", "workers": workers} if workers > 1 else {}
+            self._batch = MetaWorldBatch(self.task, n_env, **spread)
             self._act = jax.jit(jax.vmap(self.policy_fn))
         n_ep = self.n_episodes
 
