@@ -136,3 +136,8 @@ def test_process_workers_give_the_numbers_of_one_process():
             split.step(np.zeros((4, 4)))
     with pytest.raises(PrefMMTInputError, match="workers"):
         MetaWorldBatch("drawer-open", 2, vectorization="processes", workers=0)
+    with MetaWorldBatch("drawer-open", 2, seed=3, vectorization="processes", workers=2) as split:
+        split.vec.procs[1].kill()                 # a worker that dies is named, not waited for
+        split.vec.procs[1].join()
+        with pytest.raises(RuntimeError, match=r"worker 1 \(lanes \(1, 2\)\) stopped"):
+            split.reset(seed=0)

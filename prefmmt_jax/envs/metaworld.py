@@ -233,12 +233,23 @@ class _ChunkedVector:
             self.conns.append(parent)
             self.procs.append(proc)
 
+    def _stopped(self, i: int, err: Exception) -> RuntimeError:   # the worker died (killed, out of memory)
+        self.procs[i].join(timeout=1)
+        return RuntimeError(f"MetaWorld worker {i} (lanes {self.chunks[i]}) stopped: exit code "
+                            f"{self.procs[i].exitcode}")
+
     def _all(self, messages):
-        for conn, message in zip(self.conns, messages):
-            conn.send(message)
+        for i, (conn, message) in enumerate(zip(self.conns, messages)):
+            try:
+                conn.send(message)
+            except (BrokenPipeError, ConnectionError) as err:
+                raise self._stopped(i, err) from err
         out = []
         for i, conn in enumerate(self.conns):
-            status, value = conn.recv()
+            try:
+                status, value = conn.recv()
+            except (EOFError, ConnectionError) as err:
+                raise self._stopped(i, err) from err
             if status != "ok":
                 raise RuntimeError(f"MetaWorld worker {i} (lanes {self.chunks[i]}): {value}")
             out.append(value)
