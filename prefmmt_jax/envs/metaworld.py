@@ -233,7 +233,7 @@ class _ChunkedVector:
             self.conns.append(parent)
             self.procs.append(proc)
 
-    def _stopped(self, i: int, err: Exception) -> RuntimeError:   # the worker died (killed, out of memory)
+    def _stopped(self, i: int) -> RuntimeError:          # the worker died (killed, out of memory)
         self.procs[i].join(timeout=1)
         return RuntimeError(f"MetaWorld worker {i} (lanes {self.chunks[i]}) stopped: exit code "
                             f"{self.procs[i].exitcode}")
@@ -243,13 +243,13 @@ class _ChunkedVector:
             try:
                 conn.send(message)
             except (BrokenPipeError, ConnectionError) as err:
-                raise self._stopped(i, err) from err
+                raise self._stopped(i) from err
         out = []
         for i, conn in enumerate(self.conns):
             try:
                 status, value = conn.recv()
             except (EOFError, ConnectionError) as err:
-                raise self._stopped(i, err) from err
+                raise self._stopped(i) from err
             if status != "ok":
                 raise RuntimeError(f"MetaWorld worker {i} (lanes {self.chunks[i]}): {value}")
             out.append(value)

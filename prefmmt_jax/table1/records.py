@@ -20,6 +20,7 @@ dataset per task (``of_latest_data``) and refuse a mixture (``require_one_settin
 """
 from __future__ import annotations
 
+import collections
 import hashlib
 import json
 import math
@@ -195,12 +196,8 @@ def current_records(records, cfg, log=print) -> list[ResultRecord]:
     says what was set aside."""
     records = list(records)
     matching = of_settings(records, cfg.preset, cfg.fingerprint)
-    other: dict[str, int] = {}
-    for r in records:
-        if r.preset == cfg.preset:
-            other[r.task] = other.get(r.task, 0) + 1
-    for r in matching:
-        other[r.task] -= 1
+    other = collections.Counter(r.task for r in records if r.preset == cfg.preset)
+    other.subtract(r.task for r in matching)
     for task, n in other.items():
         if n:
             log(f"[{task}] not shown: {n} runs made under other settings than this table's")

@@ -402,10 +402,7 @@ class RunEvaluator:
         scores, extras = [], []
         for r in range(episodes["returns"].shape[0]):
             succ = None if success is None else success[r]
-            if self.kind == "metaworld":
-                scores.append(100.0 * float(np.mean(succ)))
-            else:
-                scores.append(self._score(episodes["returns"][r], succ))
+            scores.append(self._score(episodes["returns"][r], succ))
             extras.append({"mean_return": float(np.mean(episodes["returns"][r])),
                            "mean_length": float(np.mean(episodes["lengths"][r])),
                            "success_rate": None if succ is None else float(np.mean(succ)),
@@ -556,20 +553,13 @@ def _train_and_evaluate(cfg: Table1Config, data: TaskData, actor, update, states
 
 
 def _episode_rows(episodes: dict, rows: slice) -> dict:
-    """The runs ``rows`` of `RunEvaluator.rollout`'s arrays."""
-    return {"returns": episodes["returns"][rows], "lengths": episodes["lengths"][rows],
-            "success": None if episodes["success"] is None else episodes["success"][rows],
-            "final": {k: v[rows] for k, v in episodes["final"].items()}}
+    """The runs ``rows`` of `RunEvaluator.rollout`'s arrays (a None "success" stays None)."""
+    return jax.tree_util.tree_map(lambda x: x[rows], episodes)
 
 
 def _join_episodes(groups: list) -> dict:
     """Groups of the same runs' episodes (`_episode_rows`) as one, along the episode axis."""
-    if len(groups) == 1:
-        return groups[0]
-    cat = lambda xs: np.concatenate(xs, axis=1)
-    return {"returns": cat([g["returns"] for g in groups]), "lengths": cat([g["lengths"] for g in groups]),
-            "success": None if groups[0]["success"] is None else cat([g["success"] for g in groups]),
-            "final": {k: cat([g["final"][k] for g in groups]) for k in groups[0]["final"]}}
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *groups)
 
 
 def _evaluate_kept(evaluator, kept, n_real: int, episodes: int, episode_keys, keep, desc: str) -> None:
